@@ -1,0 +1,192 @@
+"""Extended-state Kalman filter (ESKF) on the 2-DOF observer model, eqs. (6)-(13).
+
+State x = [ω_ICE, ω_ISG, θ_shf, f]  (rad/s, rad/s, rad, N·m), input u = T_ISG (N·m):
+    J_ICE·ω̇_ICE = −T_shf(θ_shf) + f        f: engine torque + model error, a random walk
+    J_ISG·ω̇_ISG = T_shf(θ_shf)/i + T_ISG
+    θ̇_shf = ω_ICE − ω_ISG/i
+and T̂_shf = T_shf(θ̂_shf) (eq. 13; = Keq·θ̂ for the paper's linear chain).  T_shf is the chain
+characteristic of `ecu.model` (lash + two damper stages; piecewise affine), so within one
+segment the model is linear and the filter is a Kalman filter on that segment's model (an
+extended KF whose Jacobian is exact): predictions that cross a segment boundary are split into
+`SUBSTEPS` sub-steps.
+
+Corrections to the paper, each selectable so that its variant stays comparable:
+* `discretisation="exact"` (default): zero-order hold via the matrix exponential per actual
+  sample interval, Q by Van Loan.  The paper's forward Euler (eq. 10-11, `"euler"`) maps the
+  undamped 14.5 Hz mode to eigenvalues 1 ± j·ω·Ts, |·| = 2.1 at 50 Hz (ω·Ts = 1.83): the
+  discrete model is unstable there.
+* `speed_model="mean"` (default): a crank or resolver speed reading is the mean over the last
+  interval (Δφ/Ts).  Two interval-integral states ξ̇ = ω make y_k = (1/Ts)·∫ω dt exact.  At 50 Hz
+  a 14.5 Hz oscillation reads 13 % smaller and 10 ms late as a mean; `"point"` is the paper's.
+* `DrivetrainModel.chain="piecewise"` (default) vs the paper's `"linear"`.
+Covariance update in Joseph form, symmetrised.
+
+Tuning (measured with tools/paper.py on the default start at 100 Hz, see reports/paper.md):
+q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine torque pulsates at twice the crank
+frequency by ±100 N·m); q_T = 1 (N·m)²/s model-error torque on each inertia; σ = 0.5 rpm per
+speed (quantisation 0.125 rpm is 0.036 rpm rms; the rest covers sensor noise).  The RMSE is
+flat within ±3 % for q_f in 1e5…1e8 and σ in 0.1…2 rpm.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .model import DrivetrainModel
+
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+SUBSTEPS = 4
+
+
+@dataclass(frozen=True)
+class EskfTuning:
+    q_disturbance: float = 2.5e6     # (N·m)²/s, random-walk density of f
+    q_torque: float = 300.0          # (N·m)²/s, model-error torque on each inertia
+    speed_sigma_rpm: float = 0.5     # measurement noise σ of each speed
+    discretisation: str = "exact"    # exact | euler
+    speed_model: str = "mean"        # mean | point
+
+    def __post_init__(self):
+        if self.discretisation not in ("exact", "euler"):
+            raise ValueError("discretisation must be 'exact' or 'euler'")
+        if self.speed_model not in ("mean", "point"):
+            raise ValueError("speed_model must be 'mean' or 'point'")
+        if min(self.q_disturbance, self.q_torque, self.speed_sigma_rpm) <= 0:
+            raise ValueError("noise densities must be positive")
+
+
+def segment_model(model: DrivetrainModel, slope: float, offset: float):
+    """Continuous [x; ξ] system of one chain segment: A (6×6), B (6×2, inputs [T_ISG, 1]), G Qc Gᵀ shape."""
+    i, ji, je = model.gear_ratio, model.inertia_isg, model.inertia_ice
+    a = np.zeros((6, 6))
+    a[0, 2], a[0, 3] = -slope / je, 1.0 / je
+    a[1, 2] = slope / (ji * i)
+    a[2, 0], a[2, 1] = 1.0, -1.0 / i
+    a[4, 0] = a[5, 1] = 1.0                     # ξ̇ = ω (interval integrals)
+    b = np.zeros((6, 2))
+    b[1, 0] = 1.0 / ji
+    b[0, 1], b[1, 1] = -offset / je, offset / (ji * i)
+    g = np.zeros((6, 3))
+    g[0, 0], g[1, 1], g[3, 2] = 1.0 / je, 1.0 / ji, 1.0
+    return a, b, g
+
+
+def discretise(a, b, g, qc, h: float, method: str):
+    """Φ, Γ, Q of ẋ = A x + B u + G w over h (ZOH input; Van Loan for Q) or by forward Euler."""
+    n = a.shape[0]
+    gqg = g @ qc @ g.T
+    if method == "euler":
+        return np.eye(n) + h * a, h * b, gqg * h
+    from scipy.linalg import expm
+
+    m = np.zeros((n + b.shape[1], n + b.shape[1]))
+    m[:n, :n], m[:n, n:] = a, b
+    e = expm(m * h)
+    vl = np.zeros((2 * n, 2 * n))
+    vl[:n, :n], vl[:n, n:], vl[n:, n:] = -a, gqg, a.T
+    ev = expm(vl * h)
+    q = ev[n:, n:].T @ ev[:n, n:]
+    return e[:n, :n], e[:n, n:], 0.5 * (q + q.T)
+
+
+class Eskf:
+    """`step(ts, isg_torque, engine_speed, isg_speed)`: speeds in rad/s, torque in N·m, ts in s.
+
+    Names follow filterpy: x, P, Q, R, K, y (innovation), S; x_prior/x_post after each step.
+    """
+
+    def __init__(self, model: DrivetrainModel, tuning: EskfTuning = EskfTuning()):
+        self.tuning = tuning
+        sigma = tuning.speed_sigma_rpm / RPM_PER_RAD_S
+        self.R = np.eye(2) * sigma ** 2
+        self.H = np.zeros((2, 6))
+        if tuning.speed_model == "mean":
+            self.H[0, 4] = self.H[1, 5] = 1.0
+        else:
+            self.H[0, 0] = self.H[1, 1] = 1.0
+        self._qc = np.diag([tuning.q_torque, tuning.q_torque, tuning.q_disturbance])
+        self.set_model(model)
+        self.reset()
+
+    def set_model(self, model: DrivetrainModel) -> None:
+        """Switch to another parameter set (e.g. the learned one); the estimate is kept."""
+        self.model = model
+        self._segments = model.segments()
+        self._bounds = [s[1] for s in self._segments[:-1]]
+        self._cache: dict = {}
+
+    def reset(self, engine_speed: float = 0.0, isg_speed: float = 0.0) -> None:
+        self.x = np.zeros(4)
+        self.x[0], self.x[1] = engine_speed, isg_speed
+        sigma_w = 20.0 / RPM_PER_RAD_S
+        self.P = np.diag([sigma_w ** 2, sigma_w ** 2, 0.05 ** 2, 200.0 ** 2])
+        self.x_prior = self.x_post = np.concatenate([self.x, [engine_speed, isg_speed]])
+        self.y = np.zeros(2)
+
+    def segment(self, theta: float) -> int:
+        for k, bound in enumerate(self._bounds):
+            if theta < bound:
+                return k
+        return len(self._bounds)
+
+    def _matrices(self, seg: int, h: float):
+        key = (seg, round(h, 9))
+        mats = self._cache.get(key)
+        if mats is None:
+            if len(self._cache) > 256:
+                self._cache.clear()
+            _, _, slope, offset = self._segments[seg]
+            a, b, g = segment_model(self.model, slope, offset)
+            mats = discretise(a, b, g, self._qc, h, self.tuning.discretisation)
+            self._cache[key] = mats
+        return mats
+
+    def _predict(self, ts: float, u: np.ndarray, n_sub: int):
+        s = np.zeros(6)
+        s[:4] = self.x
+        p = np.zeros((6, 6))
+        p[:4, :4] = self.P
+        h = ts / n_sub
+        for _ in range(n_sub):
+            phi, gam, q = self._matrices(self.segment(s[2]), h)
+            s = phi @ s + gam @ u
+            p = phi @ p @ phi.T + q
+        return s, p
+
+    def step(self, ts: float, isg_torque: float, engine_speed: float, isg_speed: float) -> None:
+        """Predict over ts with the interval's mean ISG torque, then update with the speeds."""
+        u = np.array((isg_torque, 1.0))
+        seg0 = self.segment(self.x[2])
+        s, p = self._predict(ts, u, 1)
+        if self.segment(s[2]) != seg0:
+            s, p = self._predict(ts, u, SUBSTEPS)
+        s[4:] /= ts                                   # interval integrals → mean speeds
+        p[4:, :] /= ts
+        p[:, 4:] /= ts
+        self.x_prior = s
+        hm = self.H
+        self.y = np.array((engine_speed, isg_speed)) - hm @ s
+        sm = hm @ p @ hm.T + self.R
+        k = np.linalg.solve(sm, hm @ p).T               # K = P Hᵀ S⁻¹
+        s = s + k @ self.y
+        ikh = np.eye(6) - k @ hm
+        p = ikh @ p @ ikh.T + k @ self.R @ k.T          # Joseph form
+        self.x_post = s
+        self.x = s[:4].copy()
+        self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
+
+    def shaft_torque(self, theta: float) -> float:
+        _, _, slope, offset = self._segments[self.segment(theta)]
+        return slope * theta + offset
+
+    @property
+    def damper_torque(self) -> float:
+        """T̂_shf, N·m (eq. 13)."""
+        return float(self.shaft_torque(self.x[2]))
+
+    @property
+    def disturbance(self) -> float:
+        """f̂, N·m."""
+        return float(self.x[3])

@@ -1,0 +1,130 @@
+"""The ECU's 2-DOF observer model, eq. (6), and its shaft (chain) characteristic.
+
+Learned parameters: Keq (N·m/rad, stage-2 stiffness of the whole chain, engine-side twist),
+gear ratio i, J_ISG (kg·m², referred to the ISG speed), J_ICE (kg·m²).
+
+Design data that the ECU is configured with and does not learn: the gear backlash θg and the
+damper's two stages (K1, K2, limit θd), all from Table 1 / the damper drawing.  They give the
+torque of the chain as a function of its total twist θ_shf (lash + elastic twist):
+    e = dead-zone(θ_shf, θg)                     (no torque while the teeth are in the gap)
+    T = Keq1·e                   for |e| ≤ e_b   (damper stage 1)
+    T = sign(e)·(T_b + Keq·(|e| − e_b))  beyond  (damper stage 2)
+with T_b = K1·θd, Keq1 = 1/(1/Keq − 1/K2 + 1/K1), e_b = T_b/Keq1.  The paper's model is the
+linear special case T = Keq·θ (`chain="linear"`).  Why the ECU needs it: from rest the ISG
+first takes up the lash, which shifts θ_shf by up to 2·θg = 0.035 rad, i.e. 55 N·m at
+Keq = 1575; the disturbance f acts on the engine side only and cannot absorb it (measured on
+the default start at 100 Hz: damper-torque RMSE 18.8 N·m with the linear chain, see
+tools/paper.py for the current figure with the piecewise chain).
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+
+
+class ModelError(ValueError):
+    """Invalid observer-model parameters (message names the file and key)."""
+
+
+@dataclass(frozen=True)
+class DrivetrainModel:
+    keq: float = 1575.44           # N·m/rad (eq. 6 reduction of the default plant, stage 2)
+    gear_ratio: float = 2.1
+    inertia_isg: float = 0.0875574
+    inertia_ice: float = 0.38
+    backlash_angle: float = 0.0175          # θg, rad (Table 1)
+    damper_limit_angle: float = 0.08        # θd, rad (Table 1)
+    damper_stiffness_stage1: float = 1409.602   # N·m/rad (damper drawing)
+    damper_stiffness_stage2: float = 1600.0     # N·m/rad (Table 1)
+    chain: str = "piecewise"                # piecewise | linear (paper)
+
+    LEARNED = ("keq", "gear_ratio", "inertia_isg", "inertia_ice")
+
+    def __post_init__(self):
+        for f in fields(self):
+            if f.name == "chain":
+                continue
+            v = getattr(self, f.name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ModelError(f"{f.name}: expected a finite number, got {v!r}")
+            if v < 0 or (v == 0 and f.name in self.LEARNED + ("damper_stiffness_stage1", "damper_stiffness_stage2")):
+                raise ModelError(f"{f.name}: must be > 0, got {v!r}")
+        if self.chain not in ("piecewise", "linear"):
+            raise ModelError(f"chain: must be 'piecewise' or 'linear', got {self.chain!r}")
+
+    @property
+    def natural_frequency_hz(self) -> float:
+        """ω_n² = Keq·(1/J_ICE + 1/(i²·J_ISG)): the eigenfrequency of eq. (6).
+
+        The paper's eq. (25) ω_n² = Keq/(J_ICE + i²·J_ISG) is not: it is the frequency of a
+        single inertia J_ICE + i²J_ISG on a grounded spring.  With Table 3's values it gives
+        14.6 Hz where the model of eq. (6) oscillates at 29.7 Hz.
+        """
+        i = self.gear_ratio
+        return math.sqrt(self.keq * (1 / self.inertia_ice + 1 / (i * i * self.inertia_isg))) / (2 * math.pi)
+
+    def learned(self) -> dict:
+        return {k: getattr(self, k) for k in self.LEARNED}
+
+    def with_learned(self, **values) -> "DrivetrainModel":
+        return replace(self, **{k: float(v) for k, v in values.items() if k in self.LEARNED})
+
+    def scaled(self, keq=1.0, inertia_isg=1.0, gear_ratio=1.0, inertia_ice=1.0) -> "DrivetrainModel":
+        return replace(self, keq=self.keq * keq, inertia_isg=self.inertia_isg * inertia_isg,
+                       gear_ratio=self.gear_ratio * gear_ratio, inertia_ice=self.inertia_ice * inertia_ice)
+
+    def segments(self) -> list[tuple[float, float, float, float]]:
+        """Chain characteristic as (θ_lo, θ_hi, slope, offset): T = slope·θ + offset on [θ_lo, θ_hi)."""
+        if self.chain == "linear":
+            return [(-math.inf, math.inf, self.keq, 0.0)]
+        g = self.backlash_angle
+        other = max(1.0 / self.keq - 1.0 / self.damper_stiffness_stage2, 0.0)
+        keq1 = 1.0 / (other + 1.0 / self.damper_stiffness_stage1)
+        t_b = self.damper_stiffness_stage1 * self.damper_limit_angle
+        e_b = t_b / keq1
+        k2 = self.keq
+        return [
+            (-math.inf, -g - e_b, k2, -t_b + k2 * e_b + k2 * g),
+            (-g - e_b, -g, keq1, keq1 * g),
+            (-g, g, 0.0, 0.0),
+            (g, g + e_b, keq1, -keq1 * g),
+            (g + e_b, math.inf, k2, t_b - k2 * e_b - k2 * g),
+        ]
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+MAX_FILE_BYTES = 1 << 20
+
+
+def model_from_dict(data: dict, source: str = "model") -> DrivetrainModel:
+    if not isinstance(data, dict):
+        raise ModelError(f"{source}: expected a JSON object")
+    names = {f.name for f in fields(DrivetrainModel)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ModelError(f"{source}: unknown key(s) {', '.join(unknown)}")
+    try:
+        return DrivetrainModel(**data)
+    except ModelError as exc:
+        raise ModelError(f"{source}: {exc}") from None
+
+
+def load_model(path: str | Path) -> DrivetrainModel:
+    """Nominal observer parameters from JSON (or TOML by suffix); missing keys take defaults."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_FILE_BYTES:
+            raise ModelError(f"{path}: larger than {MAX_FILE_BYTES} bytes")
+        text = path.read_text(encoding="utf-8")
+        data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ModelError(f"{path}: not a valid parameter file: {exc}") from None
+    return model_from_dict(data, str(path))
