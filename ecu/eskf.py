@@ -155,6 +155,13 @@ class Eskf:
             p = phi @ p @ phi.T + q
         return s, p
 
+    def predict(self, ts: float, isg_torque: float) -> None:
+        """Advance over ts without a measurement (a lost sample): x and P only."""
+        u = np.array((isg_torque, 1.0))
+        s, p = self._predict(ts, u, SUBSTEPS)
+        self.x = s[:4].copy()
+        self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
+
     def step(self, ts: float, isg_torque: float, engine_speed: float, isg_speed: float) -> None:
         """Predict over ts with the interval's mean ISG torque, then update with the speeds."""
         u = np.array((isg_torque, 1.0))

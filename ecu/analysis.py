@@ -1,0 +1,156 @@
+"""Post-start analysis of one start window: resonance (CWT), learning, natural frequency.
+
+Pure numerics: `analyse(window, model, config)` → `StartAnalysis`.  Shared by the live ECU
+and tools.analyze.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import cwt
+from .learning import LearningBounds, LearningResult, fit_engine_side, fit_isg_side, two_dof_mode
+from .model import DrivetrainModel
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    voices_per_octave: int = 15
+    f_min_hz: float = 5.0
+    f_max_hz: float = 40.0            # also capped at 0.74 × Nyquist (CWT accuracy limit)
+    learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
+    stage2_margin: float = 1.3         # ISG rows need |T̂| > margin·K1·θd (damper stage 2)
+    engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
+    compression_orders: tuple[int, ...] = (2, 4, 6)
+    max_fn_vs_peak: float = 0.15       # |f_n − f_peak|/f_peak above this: inconsistent, reject
+    detrend: str = "highpass"          # quasi-static torque out before the CWT (see ecu.cwt)
+    excitation_order: float | None = None   # search only near this engine order (None: global max)
+    bounds: LearningBounds = field(default_factory=LearningBounds)
+
+
+@dataclass(frozen=True)
+class Window:
+    """Uniformly sampled start window (ts s); `filled` marks interpolated (lost) samples."""
+    ts: float
+    t: np.ndarray
+    engine_speed: np.ndarray      # rad/s, interval means
+    isg_speed: np.ndarray         # rad/s
+    isg_torque: np.ndarray        # N·m
+    damper_torque: np.ndarray     # N·m, ESKF estimate
+    fired: np.ndarray             # bool: fuel injection on / engine fired
+    filled: np.ndarray            # bool
+
+
+@dataclass(frozen=True)
+class StartAnalysis:
+    resonance: cwt.Resonance
+    learning: LearningResult
+    natural_frequency_hz: float
+    damping_ratio: float
+    reasons: tuple[str, ...]
+    analysis_time_s: float
+    inertia_ice_from_peak: float      # the paper's route (corrected eq. 25 with the CWT peak)
+
+    @property
+    def resonance_found(self) -> bool:
+        return self.resonance.reason is None and math.isfinite(self.resonance.frequency_hz)
+
+
+def _block_mean(x: np.ndarray, d: int) -> np.ndarray:
+    n = len(x) // d * d
+    return x[:n].reshape(-1, d).mean(axis=1)
+
+
+def _block_any(x: np.ndarray, d: int) -> np.ndarray:
+    n = len(x) // d * d
+    return x[:n].reshape(-1, d).any(axis=1)
+
+
+def _rows(mask: np.ndarray) -> np.ndarray:
+    """Kernel rows k = 1…n−2 valid where samples k−1, k, k+1 all are."""
+    return mask[:-2] & mask[1:-1] & mask[2:]
+
+
+def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:
+    bounds = config.bounds
+    d = max(1, round(config.learn_interval_s / window.ts))
+    ts = window.ts * d
+    m_e, m_i, u = (_block_mean(v, d) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
+    torque = _block_mean(window.damper_torque, d)
+    fired, filled = _block_any(window.fired, d), _block_any(window.filled, d)
+    unfired = ~fired & ~filled
+    t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
+    sign = -1.0 if np.sum(torque[unfired]) < 0 else 1.0        # driving flank while cranking
+    stage2 = unfired & (sign * torque > config.stage2_margin * t_b)
+    rows_isg = _rows(stage2)
+    if rows_isg.sum() < bounds.min_rows:
+        return LearningResult(False, f"too few samples in damper stage 2 while cranking ({int(rows_isg.sum())})")
+    (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg)
+    j_isg, alpha, beta, _, gamma, delta = th
+    if not (alpha > 0 and beta > 0 and j_isg > 0):
+        return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)" % (j_isg, alpha, beta),
+                              condition=cond, rows_isg=n_isg)
+    ratio, keq = alpha / beta, alpha * alpha / beta
+    lo, hi = config.engine_rows_rpm
+    rpm = m_e * 60 / (2 * math.pi)
+    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
+    if rows_ice.sum() < bounds.min_rows:
+        return LearningResult(False, f"too few unfired samples between {lo:.0f} and {hi:.0f} rpm ({int(rows_ice.sum())})",
+                              condition=cond, rows_isg=n_isg)
+    (th2, std2, cond2), n_ice = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, config.compression_orders)
+    j_ice, engine_damping = th2[0], th2[2]
+    std = {**std, **std2}
+    fn, zeta = two_dof_mode(keq, ratio, j_isg, max(j_ice, 1e-12), shaft_damping=gamma * ratio,
+                            isg_damping=delta - gamma / ratio, engine_damping=max(engine_damping, 0.0))
+    values = {"keq": keq, "gear_ratio": ratio, "inertia_isg": j_isg, "inertia_ice": j_ice}
+    reason = None
+    for name, value in values.items():
+        lo_b, hi_b = getattr(bounds, name)
+        if not (math.isfinite(value) and lo_b <= value <= hi_b):
+            reason = f"{name} = {value:.4g} outside the plausible range [{lo_b:g}, {hi_b:g}]"
+            break
+        if std[name] > bounds.max_relative_std * abs(value):
+            reason = f"{name} too uncertain (±{100 * std[name] / abs(value):.1f} %)"
+            break
+    if reason is None and max(cond, cond2) > bounds.max_condition:
+        reason = f"ill-conditioned regression (condition {max(cond, cond2):.2g})"
+    return LearningResult(reason is None, reason, keq, ratio, j_isg, j_ice, fn, zeta, std,
+                          n_isg, n_ice, max(cond, cond2))
+
+
+def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = AnalysisConfig()) -> StartAnalysis:
+    t0 = time.perf_counter()
+    fs = 1.0 / window.ts
+    f_max = min(config.f_max_hz, 0.74 * fs / 2)
+    reasons = []
+    try:
+        exc = None
+        if config.excitation_order is not None:
+            exc = config.excitation_order * window.engine_speed / (2 * math.pi)
+        res = cwt.find_resonance(window.damper_torque, fs, voices_per_octave=config.voices_per_octave,
+                                 f_min=config.f_min_hz, f_max=f_max, detrend=config.detrend,
+                                 excitation_hz=exc)
+    except ValueError as exc:
+        res = cwt.Resonance(math.nan, math.nan, math.nan, (math.nan, math.nan), math.nan,
+                            (math.nan, math.nan), math.nan, (), str(exc))
+    if res.reason:
+        reasons.append(f"no resonance: {res.reason}")
+    learning = learn(window, model, config)
+    fn, zeta = learning.natural_frequency_hz, learning.damping_ratio
+    if learning.accepted and res.reason is None and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
+        learning = LearningResult(False, f"natural frequency {fn:.2f} Hz inconsistent with the resonance at "
+                                         f"{res.frequency_hz:.2f} Hz", **{k: getattr(learning, k) for k in (
+                                             "keq", "gear_ratio", "inertia_isg", "inertia_ice", "natural_frequency_hz",
+                                             "damping_ratio", "std_errors", "rows_isg", "rows_ice", "condition")})
+    if not learning.accepted:
+        reasons.append(f"learning rejected: {learning.reason}")
+        fn, zeta = math.nan, math.nan
+    j_peak = math.nan
+    if res.reason is None and learning.accepted:
+        w2 = (2 * math.pi * res.frequency_hz) ** 2
+        denom = w2 / learning.keq - 1.0 / (learning.gear_ratio ** 2 * learning.inertia_isg)
+        j_peak = 1.0 / denom if denom > 0 else math.nan
+    return StartAnalysis(res, learning, fn, zeta, tuple(reasons), time.perf_counter() - t0, j_peak)

@@ -1,0 +1,221 @@
+"""Input frames → estimator samples: validation, decoding, E2E checks, alignment, timeouts.
+
+Used by the live ECU (frames from the bus) and by tools.analyze (frames from a log), so both
+feed the estimator the same samples for the same frames.
+
+Validation, in order (each rejection is counted by reason, never decoded as data): error and
+remote frames, CAN FD frames, IDs that are not an input of this ECU (contract outputs and
+PlantTruth are ignored and counted apart), wrong DLC, E2E CRC, E2E alive counter (repeated,
+wrong sequence), decoding, non-finite or out-of-range values (outside the DBC's min/max).
+
+Alignment: EngineData and IsgData are sent by different nodes, each with its own alive
+counter.  The receiver unwraps each counter into a sequence number (E2E tells how many frames
+were lost in between) and pairs the two streams by sequence: the offset between the streams is
+taken once, from the first pair whose timestamps are within half a cycle, and kept until a
+stream restarts.  A sample is the pair (ω_ICE, ω_ISG, T_ISG) of one cycle, stamped with the
+later frame's timestamp; its interval dt is the sequence step × the DBC cycle time.  So arrival
+jitter, reordering within the hold-back and late ticks change nothing, and lost frames give
+dt = n·cycle.  Samples leave in sequence order; a slot whose partner never comes is dropped
+once a later slot of the same stream is complete.
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass
+
+import dbc
+from dbc import e2e
+
+RAD_S_PER_RPM = 2.0 * math.pi / 60.0
+MAX_PENDING = 64
+
+
+@dataclass(frozen=True)
+class Sample:
+    t: float                  # s, frame timestamp (later of the pair)
+    dt: float                 # s, interval since the previous sample (n × cycle)
+    engine_speed: float       # rad/s, mean over the interval
+    isg_speed: float          # rad/s
+    isg_torque: float         # N·m, mean applied over the interval
+    fuel_injection: bool | None
+    seq: int                  # ISG sequence number
+
+
+@dataclass
+class _Stream:
+    name: str
+    frame_id: int
+    signals: dict
+    counter: e2e.CounterCheck
+    seq: int = -1
+    last_t: float | None = None
+
+    def reset(self):
+        self.counter.reset()
+        self.seq = -1
+        self.last_t = None
+
+
+class InputDecoder:
+    """Feed can.Message objects with `accept`, take aligned samples with `pop_samples`."""
+
+    INPUTS = (dbc.ENGINE_DATA, dbc.ISG_DATA)
+
+    def __init__(self, db=None, max_delta: int = 3):
+        self.db = db if db is not None else dbc.load()
+        dbc.require_messages(self.db, {dbc.ENGINE_DATA: ("EngineSpeed", "FuelInjection"),
+                                       dbc.ISG_DATA: ("IsgSpeed", "IsgTorque")})
+        self.cycle_s = dbc.cycle_time_s(self.db, dbc.ISG_DATA) or 0.01
+        self.streams = {}
+        for name in self.INPUTS:
+            msg = self.db.get_message_by_name(name)
+            limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
+            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta))
+        self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
+        self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
+        self._ignored_ids = {m.frame_id for m in self.db.messages} - set(self.streams)
+        self.rejected = Counter()
+        self.counts = Counter()
+        self.lost_frames = 0
+        self._pending = {self._engine.frame_id: {}, self._isg.frame_id: {}}
+        self._offset = None
+        self._last_sample_seq = None
+        self.last_rx = {name: None for name in self.INPUTS}   # caller's clock at accept()
+
+    # ---- validation -------------------------------------------------------------------
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def _reject(self, reason: str) -> None:
+        self.rejected[reason] += 1
+
+    def accept(self, msg, now: float | None = None) -> bool:
+        """Validate one frame; True if it was an accepted input frame."""
+        self.counts["read"] += 1
+        if msg.is_error_frame:
+            self._reject("error_frame")
+            return False
+        if msg.is_remote_frame:
+            self._reject("remote_frame")
+            return False
+        if getattr(msg, "is_fd", False):
+            self._reject("fd_frame")
+            return False
+        stream = self.streams.get(msg.arbitration_id) if not msg.is_extended_id else None
+        if stream is None:
+            if not msg.is_extended_id and msg.arbitration_id in self._ignored_ids:
+                self.counts["ignored"] += 1
+            else:
+                self._reject("unknown_id")
+            return False
+        data = bytes(msg.data)
+        if len(data) != 8 or msg.dlc != 8:
+            self._reject("dlc")
+            return False
+        if not e2e.check_crc(stream.frame_id, data):
+            self._reject("crc")
+            return False
+        status = stream.counter.check(data[1] & 0x0F)
+        if status is e2e.E2EStatus.INVALID:
+            self._reject("counter_invalid")
+            return False
+        if status is e2e.E2EStatus.REPEATED:
+            self._reject("counter_repeated")
+            return False
+        try:
+            values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
+        except Exception:
+            self._reject("decode")
+            return False
+        for name, value in values.items():
+            lo, hi = stream.signals.get(name, (None, None))
+            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+                self._reject("range")
+                return False
+        t = float(msg.timestamp)
+        if status is e2e.E2EStatus.WRONG_SEQUENCE or status is e2e.E2EStatus.INITIAL or stream.seq < 0:
+            # (re)synchronise: sequence from the time since the last frame of this stream
+            if stream.seq < 0 or stream.last_t is None:
+                self._restart(stream)
+                stream.seq = 0
+            else:
+                jump = max(1, round((t - stream.last_t) / self.cycle_s))
+                stream.seq += jump
+                self._offset = None
+            if status is e2e.E2EStatus.WRONG_SEQUENCE:
+                self._reject("counter_sequence")
+                stream.last_t = t
+                return False
+        else:
+            step = 1 + stream.counter.last_lost if status is e2e.E2EStatus.OK_SOME_LOST else 1
+            self.lost_frames += step - 1
+            stream.seq += step
+        stream.last_t = t
+        self.last_rx[stream.name] = now
+        self.counts["accepted"] += 1
+        pending = self._pending[stream.frame_id]
+        pending[stream.seq] = (t, values)
+        if len(pending) > MAX_PENDING:
+            del pending[min(pending)]
+        return True
+
+    def _restart(self, stream: _Stream) -> None:
+        self._offset = None
+        self._pending[stream.frame_id].clear()
+        self._last_sample_seq = None
+
+    # ---- alignment --------------------------------------------------------------------
+    def _find_offset(self):
+        eng, isg = self._pending[self._engine.frame_id], self._pending[self._isg.frame_id]
+        half = 0.5 * self.cycle_s
+        for s_i in sorted(isg):
+            t_i = isg[s_i][0]
+            best = min(eng.items(), key=lambda kv: abs(kv[1][0] - t_i), default=None)
+            if best is not None and abs(best[1][0] - t_i) < half:
+                return s_i - best[0]
+        return None
+
+    def pop_samples(self) -> list[Sample]:
+        """Complete samples in sequence order (call after each batch of accepts)."""
+        eng, isg = self._pending[self._engine.frame_id], self._pending[self._isg.frame_id]
+        if self._offset is None:
+            self._offset = self._find_offset()
+            if self._offset is None:
+                return []
+        out = []
+        for s_i in sorted(isg):
+            s_e = s_i - self._offset
+            if s_e not in eng:
+                # partner lost for good once a later engine frame is there
+                if eng and max(eng) > s_e:
+                    del isg[s_i]
+                    self.counts["unpaired"] += 1
+                    continue
+                break
+            t_i, v_i = isg.pop(s_i)
+            t_e, v_e = eng.pop(s_e)
+            for old in [s for s in eng if s < s_e]:
+                del eng[old]
+                self.counts["unpaired"] += 1
+            prev = self._last_sample_seq
+            dt = self.cycle_s * (s_i - prev if prev is not None and s_i > prev else 1)
+            self._last_sample_seq = s_i
+            out.append(Sample(t=max(t_i, t_e), dt=dt,
+                              engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM,
+                              isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM,
+                              isg_torque=float(v_i["IsgTorque"]),
+                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i))
+        return out
+
+    def timed_out(self, now: float, cycles: float = 3.0) -> list[str]:
+        """Input messages whose last accepted frame is older than `cycles` cycles (caller's clock)."""
+        limit = cycles * self.cycle_s
+        return [name for name, t in self.last_rx.items() if t is not None and now - t > limit]
+
+    def summary(self) -> dict:
+        return {"read": self.counts["read"], "accepted": self.counts["accepted"],
+                "ignored": self.counts["ignored"], "unpaired": self.counts["unpaired"],
+                "lost_frames": self.lost_frames, "rejected": dict(self.rejected),
+                "rejected_total": self.rejected_total}

@@ -1,0 +1,189 @@
+"""The estimator pipeline: samples → ESKF → start detection → window → analysis → learning.
+
+One implementation, two front ends: the ECU's tick loop (ecu.service) and the batch path
+(tools.analyze) both call `EcuPipeline.feed(sample)` in sample order and get the same events.
+No I/O, no clocks: time is the samples' own.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dbc import EcuState, FaultFlag
+
+from .analysis import AnalysisConfig, StartAnalysis, Window, analyse
+from .eskf import Eskf, EskfTuning
+from .frames import Sample
+from .model import DrivetrainModel
+from .startup import StartConfig, StartDetector
+
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class StartBegun:
+    start_id: int
+    t: float
+
+
+@dataclass(frozen=True)
+class StartAborted:
+    start_id: int
+    t: float
+    reason: str
+
+
+@dataclass(frozen=True)
+class StartReport:
+    start_id: int
+    t_start: float
+    t_end: float
+    analysis: StartAnalysis
+    model_before: DrivetrainModel
+    model_after: DrivetrainModel
+    samples: int
+
+    def to_dict(self) -> dict:
+        """The `tools.analyze --json` start schema."""
+        a, res, lr = self.analysis, self.analysis.resonance, self.analysis.learning
+        nan2none = lambda v: None if v is None or (isinstance(v, float) and not math.isfinite(v)) else float(v)
+        return {
+            "start_id": self.start_id, "t_start": self.t_start, "t_end": self.t_end,
+            "resonance_frequency_hz": nan2none(res.frequency_hz),
+            "resonance_amplitude_nm": nan2none(res.amplitude),
+            "band_hz": [nan2none(res.band_hz[0]), nan2none(res.band_hz[1])],
+            "paper_frequency_hz": nan2none(res.paper_frequency_hz),
+            "paper_band_hz": [nan2none(res.paper_band_hz[0]), nan2none(res.paper_band_hz[1])],
+            "natural_frequency_hz": nan2none(a.natural_frequency_hz),
+            "damping_ratio": nan2none(a.damping_ratio),
+            "keq": nan2none(lr.keq), "gear_ratio": nan2none(lr.gear_ratio),
+            "inertia_isg": nan2none(lr.inertia_isg), "inertia_ice": nan2none(lr.inertia_ice),
+            "std_errors": {k: nan2none(v) for k, v in lr.std_errors.items()},
+            "params_accepted": lr.accepted,
+            "reasons": list(a.reasons),
+            "samples": self.samples,
+            "analysis_ms": 1e3 * a.analysis_time_s,
+        }
+
+
+@dataclass
+class EcuPipeline:
+    model: DrivetrainModel = field(default_factory=DrivetrainModel)
+    tuning: EskfTuning = field(default_factory=EskfTuning)
+    start_config: StartConfig = field(default_factory=StartConfig)
+    analysis_config: AnalysisConfig = field(default_factory=AnalysisConfig)
+    learn: bool = True              # switch the ESKF to accepted learned parameters
+    cycle_s: float | None = None    # input cycle (DBC); None: the first sample's interval
+
+    def __post_init__(self):
+        self.eskf = Eskf(self.model, self.tuning)
+        self.detector = StartDetector(self.start_config)
+        self.state = EcuState.WAITING_FOR_START
+        self.faults = FaultFlag.NONE
+        self.start_id = 0
+        self.reports: list[StartReport] = []
+        self._initialised = False
+        self._history = deque(maxlen=256)       # recent samples, for the pre-trigger part
+        self._window = None
+        self._t_begin = None
+        self.last_t = None
+
+    # ------------------------------------------------------------------------------------
+    def reset_estimator(self) -> None:
+        """After an input timeout: the estimate restarts from the next sample."""
+        self._initialised = False
+
+    def _record(self, t, dt, sample, filled):
+        row = (t, dt, sample.engine_speed, sample.isg_speed, sample.isg_torque,
+               self.eskf.damper_torque, bool(sample.fuel_injection) if sample.fuel_injection is not None
+               else sample.engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm,
+               filled)
+        self._history.append(row)
+        if self._window is not None:
+            self._window.append(row)
+
+    def feed(self, sample: Sample) -> list:
+        """Process one sample; returns the events it caused (StartBegun/StartReport/StartAborted)."""
+        events = []
+        if not self._initialised:
+            self.eskf.reset(sample.engine_speed, sample.isg_speed)
+            self._initialised = True
+        cycle = self.cycle_s or sample.dt
+        self.cycle_s = cycle
+        n = max(1, round(sample.dt / cycle))
+        if n > 1:   # lost samples: predict across them, then a normal step over the last cycle
+            self.eskf.predict((n - 1) * cycle, sample.isg_torque)
+            for k in range(1, n):   # interpolated rows keep the window uniformly sampled
+                prev = self._history[-1] if self._history else None
+                if prev is not None:
+                    w = k / n
+                    fake = Sample(prev[0] + k * cycle, cycle, (1 - w) * prev[2] + w * sample.engine_speed,
+                                  (1 - w) * prev[3] + w * sample.isg_speed, (1 - w) * prev[4] + w * sample.isg_torque,
+                                  sample.fuel_injection, sample.seq)
+                    self._record(fake.t, cycle, fake, True)
+        self.eskf.step(cycle, sample.isg_torque, sample.engine_speed, sample.isg_speed)
+        self.last_t = sample.t
+        self._record(sample.t, cycle, sample, False)
+        change = self.detector.update(sample.t, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
+                                      sample.fuel_injection)
+        if change == "begin":
+            self.start_id += 1
+            self.state = EcuState.START_IN_PROGRESS
+            self.faults &= ~FaultFlag.START_ABORTED
+            keep = max(1, round(self.start_config.pre_trigger_s / cycle)) + 1
+            self._window = list(self._history)[-keep:]
+            self._t_begin = self._window[0][0]
+            events.append(StartBegun(self.start_id, sample.t))
+        elif change == "end":
+            events.append(self._finish(sample.t, cycle))
+        elif isinstance(change, tuple):
+            events.append(self._abort(sample.t, change[1]))
+        elif self.state == EcuState.REPORTED and not self.detector.in_progress and self.detector.phase == "armed":
+            self.state = EcuState.WAITING_FOR_START
+        return events
+
+    def abort(self, t: float, reason: str):
+        """Input timeout or other outside reason; returns a StartAborted or None."""
+        change = self.detector.abort(reason)
+        self.reset_estimator()
+        return self._abort(t, reason) if change else None
+
+    def _abort(self, t, reason):
+        self._window = None
+        self.state = EcuState.WAITING_FOR_START
+        self.faults |= FaultFlag.START_ABORTED
+        return StartAborted(self.start_id, t, reason)
+
+    def _finish(self, t_end: float, cycle: float) -> StartReport:
+        self.state = EcuState.ANALYSING
+        rows = self._window
+        self._window = None
+        cols = list(zip(*rows))
+        window = Window(ts=cycle, t=np.array(cols[0]), engine_speed=np.array(cols[2]),
+                        isg_speed=np.array(cols[3]), isg_torque=np.array(cols[4]),
+                        damper_torque=np.array(cols[5]), fired=np.array(cols[6], bool),
+                        filled=np.array(cols[7], bool))
+        before = self.model
+        result = analyse(window, before, self.analysis_config)
+        after = before
+        self.faults &= ~(FaultFlag.NO_RESONANCE | FaultFlag.LEARNING_REJECTED)
+        if result.resonance.reason is not None:
+            self.faults |= FaultFlag.NO_RESONANCE
+        if result.learning.accepted:
+            after = before.with_learned(**result.learning.params())
+            if self.learn:
+                self.model = after
+                self.eskf.set_model(after)
+        else:
+            self.faults |= FaultFlag.LEARNING_REJECTED
+        report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows))
+        self.reports.append(report)
+        self.state = EcuState.REPORTED
+        return report
+
+    @property
+    def in_progress(self) -> bool:
+        return self.detector.in_progress
