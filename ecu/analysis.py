@@ -42,6 +42,7 @@ class Window:
     damper_torque: np.ndarray     # N·m, ESKF estimate
     fired: np.ndarray             # bool: fuel injection on / engine fired
     filled: np.ndarray            # bool
+    valid: np.ndarray | None = None   # bool: the ESKF estimate was trustworthy (not saturated)
 
 
 @dataclass(frozen=True)
@@ -79,20 +80,34 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     d = max(1, round(config.learn_interval_s / window.ts))
     ts = window.ts * d
     m_e, m_i, u = (_block_mean(v, d) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
-    torque = _block_mean(window.damper_torque, d)
     fired, filled = _block_any(window.fired, d), _block_any(window.filled, d)
     unfired = ~fired & ~filled
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
-    sign = -1.0 if np.sum(torque[unfired]) < 0 else 1.0        # driving flank while cranking
-    stage2 = unfired & (sign * torque > config.stage2_margin * t_b)
-    rows_isg = _rows(stage2)
-    if rows_isg.sum() < bounds.min_rows:
-        return LearningResult(False, f"too few samples in damper stage 2 while cranking ({int(rows_isg.sum())})")
-    (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg)
+    # Rows in damper stage 2 on the driving flank, chosen from the shaft torque the ISG side
+    # implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
+    # its (possibly 20 % wrong) model.  Pass 1 uses the nominal J_ISG, i; pass 2 re-selects
+    # with the pass-1 estimates.
+    dm_i = np.gradient(m_i, ts)
+    j_isg, ratio = model.inertia_isg, model.gear_ratio
+    th = std = cond = None
+    previous = None
+    for _ in range(6):
+        shaft = ratio * (j_isg * dm_i - u)
+        sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking
+        stage2 = unfired & (sign * shaft > config.stage2_margin * t_b)
+        rows_isg = _rows(stage2)
+        if previous is not None and np.array_equal(rows_isg, previous):
+            break
+        previous = rows_isg
+        if rows_isg.sum() < bounds.min_rows:
+            return LearningResult(False, f"too few samples in damper stage 2 while cranking ({int(rows_isg.sum())})")
+        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg)
+        j_isg, alpha, beta = th[0], th[1], th[2]
+        if not (alpha > 0 and beta > 0 and j_isg > 0):
+            return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
+                                  % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
+        ratio = alpha / beta
     j_isg, alpha, beta, _, gamma, delta = th
-    if not (alpha > 0 and beta > 0 and j_isg > 0):
-        return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)" % (j_isg, alpha, beta),
-                              condition=cond, rows_isg=n_isg)
     ratio, keq = alpha / beta, alpha * alpha / beta
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
@@ -126,7 +141,11 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
     fs = 1.0 / window.ts
     f_max = min(config.f_max_hz, 0.74 * fs / 2)
     reasons = []
+    estimate_ok = window.valid is None or bool(np.all(window.valid))
     try:
+        if not estimate_ok:
+            raise ValueError("the torque estimate was invalid during the start (the model contradicts "
+                             "the sensors, e.g. a wrong gear ratio)")
         exc = None
         if config.excitation_order is not None:
             exc = config.excitation_order * window.engine_speed / (2 * math.pi)
@@ -140,7 +159,7 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
         reasons.append(f"no resonance: {res.reason}")
     learning = learn(window, model, config)
     fn, zeta = learning.natural_frequency_hz, learning.damping_ratio
-    if learning.accepted and res.reason is None and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
+    if learning.accepted and res.reason is None and estimate_ok and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
         learning = LearningResult(False, f"natural frequency {fn:.2f} Hz inconsistent with the resonance at "
                                          f"{res.frequency_hz:.2f} Hz", **{k: getattr(learning, k) for k in (
                                              "keq", "gear_ratio", "inertia_isg", "inertia_ice", "natural_frequency_hz",

@@ -43,17 +43,20 @@ SUBSTEPS = 4
 @dataclass(frozen=True)
 class EskfTuning:
     q_disturbance: float = 2.5e6     # (N·m)²/s, random-walk density of f
-    q_torque: float = 300.0          # (N·m)²/s, model-error torque on each inertia
+    q_torque: float = 300.0          # (N·m)²/s, model-error torque on J_ICE
+    q_torque_isg: float = 300.0      # (N·m)²/s, model-error torque on J_ISG
+    q_twist: float = 1e-2            # rad²/s, kinematic model error of θ̇ (e.g. a wrong gear ratio)
     speed_sigma_rpm: float = 0.5     # measurement noise σ of each speed
     discretisation: str = "exact"    # exact | euler
     speed_model: str = "mean"        # mean | point
+    torque_limit_nm: float = 1500.0  # |T̂_shf| beyond this is not physical: θ̂ is held at the limit
 
     def __post_init__(self):
         if self.discretisation not in ("exact", "euler"):
             raise ValueError("discretisation must be 'exact' or 'euler'")
         if self.speed_model not in ("mean", "point"):
             raise ValueError("speed_model must be 'mean' or 'point'")
-        if min(self.q_disturbance, self.q_torque, self.speed_sigma_rpm) <= 0:
+        if min(self.q_disturbance, self.q_torque, self.q_twist, self.speed_sigma_rpm) <= 0:
             raise ValueError("noise densities must be positive")
 
 
@@ -68,8 +71,8 @@ def segment_model(model: DrivetrainModel, slope: float, offset: float):
     b = np.zeros((6, 2))
     b[1, 0] = 1.0 / ji
     b[0, 1], b[1, 1] = -offset / je, offset / (ji * i)
-    g = np.zeros((6, 3))
-    g[0, 0], g[1, 1], g[3, 2] = 1.0 / je, 1.0 / ji, 1.0
+    g = np.zeros((6, 4))
+    g[0, 0], g[1, 1], g[3, 2], g[2, 3] = 1.0 / je, 1.0 / ji, 1.0, 1.0
     return a, b, g
 
 
@@ -106,7 +109,7 @@ class Eskf:
             self.H[0, 4] = self.H[1, 5] = 1.0
         else:
             self.H[0, 0] = self.H[1, 1] = 1.0
-        self._qc = np.diag([tuning.q_torque, tuning.q_torque, tuning.q_disturbance])
+        self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
 
@@ -124,6 +127,15 @@ class Eskf:
         self.P = np.diag([sigma_w ** 2, sigma_w ** 2, 0.05 ** 2, 200.0 ** 2])
         self.x_prior = self.x_post = np.concatenate([self.x, [engine_speed, isg_speed]])
         self.y = np.zeros(2)
+        self.nis = 2.0
+        self.saturated = 0
+        self.saturated_steps = 0
+
+    def warm(self, ts: float) -> None:
+        """Precompute the matrices of every segment for interval ts (keeps scipy off the tick)."""
+        for seg in range(len(self._segments)):
+            self._matrices(seg, ts)
+            self._matrices(seg, ts / SUBSTEPS)
 
     def segment(self, theta: float) -> int:
         for k, bound in enumerate(self._bounds):
@@ -177,12 +189,41 @@ class Eskf:
         self.y = np.array((engine_speed, isg_speed)) - hm @ s
         sm = hm @ p @ hm.T + self.R
         k = np.linalg.solve(sm, hm @ p).T               # K = P Hᵀ S⁻¹
+        self.nis = float(self.y @ np.linalg.solve(sm, self.y))
         s = s + k @ self.y
         ikh = np.eye(6) - k @ hm
         p = ikh @ p @ ikh.T + k @ self.R @ k.T          # Joseph form
         self.x_post = s
         self.x = s[:4].copy()
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
+        self._limit_twist()
+
+    def _limit_twist(self) -> None:
+        """Hold θ̂ where |T_shf| = torque_limit.  A model that contradicts the sensors (a gear
+        ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %, so the twist integral runs away
+        at ~25 rad/s at idle) otherwise drives the estimate to 10⁴ N·m; held, it stays bounded
+        and `saturated_steps` says the estimate is not to be trusted."""
+        theta = self.x[2]
+        torque = self.shaft_torque(theta)
+        if abs(torque) <= self.tuning.torque_limit_nm:
+            self.saturated = max(0, self.saturated - 1)
+            return
+        lo, hi = -math.inf, math.inf
+        target = math.copysign(self.tuning.torque_limit_nm, torque)
+        for a, b, slope, offset in self._segments:
+            if slope > 0:
+                th = (target - offset) / slope
+                if a <= th <= b:
+                    lo = hi = th
+        if math.isfinite(lo):
+            self.x[2] = lo
+        self.saturated = 50
+        self.saturated_steps += 1
+
+    @property
+    def valid(self) -> bool:
+        """False while the twist estimate sits at (or recently left) the physical limit."""
+        return self.saturated == 0
 
     def shaft_torque(self, theta: float) -> float:
         _, _, slope, offset = self._segments[self.segment(theta)]

@@ -30,7 +30,7 @@ class ModelError(ValueError):
 
 @dataclass(frozen=True)
 class DrivetrainModel:
-    keq: float = 1575.44           # N·m/rad (eq. 6 reduction of the default plant, stage 2)
+    keq: float = 1585.89           # N·m/rad (eq. 6 reduction of the default plant, stage 2)
     gear_ratio: float = 2.1
     inertia_isg: float = 0.0875574
     inertia_ice: float = 0.38

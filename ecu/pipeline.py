@@ -100,7 +100,7 @@ class EcuPipeline:
         row = (t, dt, sample.engine_speed, sample.isg_speed, sample.isg_torque,
                self.eskf.damper_torque, bool(sample.fuel_injection) if sample.fuel_injection is not None
                else sample.engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm,
-               filled)
+               filled, self.eskf.valid)
         self._history.append(row)
         if self._window is not None:
             self._window.append(row)
@@ -127,8 +127,13 @@ class EcuPipeline:
         self.eskf.step(cycle, sample.isg_torque, sample.engine_speed, sample.isg_speed)
         self.last_t = sample.t
         self._record(sample.t, cycle, sample, False)
+        was_armed = self.detector.phase == "armed"
         change = self.detector.update(sample.t, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
                                       sample.fuel_injection)
+        if self.detector.phase == "armed" and not was_armed:
+            # engine at rest: the chain is unloaded, so the twist restarts at zero (clears any
+            # drift or saturation of the last run)
+            self.eskf.reset(sample.engine_speed, sample.isg_speed)
         if change == "begin":
             self.start_id += 1
             self.state = EcuState.START_IN_PROGRESS
@@ -165,7 +170,7 @@ class EcuPipeline:
         window = Window(ts=cycle, t=np.array(cols[0]), engine_speed=np.array(cols[2]),
                         isg_speed=np.array(cols[3]), isg_torque=np.array(cols[4]),
                         damper_torque=np.array(cols[5]), fired=np.array(cols[6], bool),
-                        filled=np.array(cols[7], bool))
+                        filled=np.array(cols[7], bool), valid=np.array(cols[8], bool))
         before = self.model
         result = analyse(window, before, self.analysis_config)
         after = before
@@ -177,6 +182,7 @@ class EcuPipeline:
             if self.learn:
                 self.model = after
                 self.eskf.set_model(after)
+                self.eskf.warm(cycle)
         else:
             self.faults |= FaultFlag.LEARNING_REJECTED
         report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows))

@@ -150,12 +150,14 @@ def reduce_to_2dof(dt: Drivetrain, stage: int = 2) -> ReducedParams:
 
     J_ICE = J1 + J2;  J_ISG = (J3 + J4)/i² + J5 + J6  (J3, J4 turn at ω_ISG/i, so their kinetic
     energy is ½·(J3+J4)·(ω_ISG/i)²; the paper prints J4·i²);
-    1/Keq = 1/K12 + 1/K23 + 1/K34 + 1/K45 + i²/K56 (K56 twists by i·θ on the engine side).
+    1/Keq = 1/K12 + 1/K23 + 1/K34 + 1/K45 + 1/(i²·K56): the motor shaft carries T/i and twists
+    by i·θ on the motor side, so it is i²·K56 stiff seen from the engine side (the paper prints
+    i²/K56, which is 0.33 % off for the defaults and 22 % for K56 = 1e4).
     Consistent with θ̇_shf = ω_ICE − ω_ISG/i and J_ISG·ω̇_ISG − Keq·θ_shf/i = T_ISG.
     """
     i = dt.gear_ratio
     compliance = (1 / dt.K12 + 1 / damper_stiffness(dt, stage) + 1 / dt.K34 + 1 / dt.K45
-                  + i * i / dt.K56)
+                  + 1 / (i * i * dt.K56))
     return ReducedParams(keq=1.0 / compliance, gear_ratio=i,
                          inertia_isg=(dt.J3 + dt.J4) / i ** 2 + dt.J5 + dt.J6,
                          inertia_ice=dt.J1 + dt.J2)

@@ -19,7 +19,7 @@ CONTRACT = {
         "Crc": (0, 8, U, 1, 0, 255, ""),
         "AliveCounter": (8, 4, U, 1, 0, 14, ""),
         "FuelInjection": (12, 1, U, 1, 0, 1, ""),
-        "EngineSpeed": (16, 16, U, 0.125, 0, 8191.875, "rpm")}),
+        "EngineSpeed": (16, 17, S, 0.125, -8192, 8191.875, "rpm")}),  # signed: directional crank sensor
     "IsgData": (0x101, 10, "PLANT", {
         "Crc": (0, 8, U, 1, 0, 255, ""),
         "AliveCounter": (8, 4, U, 1, 0, 14, ""),

@@ -1,0 +1,96 @@
+"""python -m ecu — the torsional-vibration ECU on a CAN bus (JSON lines on stdout)."""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dbc.bus import add_bus_arguments
+
+    p = argparse.ArgumentParser(
+        prog="python -m ecu",
+        description="Observe engine starts on the CAN bus (EngineData, IsgData), estimate the "
+                    "torsional-damper torque every 20 ms tick, and after each start send the "
+                    "resonance, natural frequency and learned drivetrain parameters as CAN frames.")
+    add_bus_arguments(p)
+    p.add_argument("--dbc", metavar="PATH", help="CAN database (default: the bundled dbc/powertrain.dbc)")
+    p.add_argument("--params", metavar="PATH", help="nominal observer-model parameters (JSON/TOML): "
+                   "keq, gear_ratio, inertia_isg, inertia_ice, backlash_angle, damper_* …")
+    p.add_argument("--store", metavar="PATH", help="learned-parameter store (JSON, written atomically); "
+                   "loaded at start-up as the initial model")
+    p.add_argument("--max-starts", type=int, metavar="N", help="exit after N analysed starts")
+    p.add_argument("--tick-ms", type=float, default=20.0, help="tick period in ms (default 20)")
+    p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters (fixed-parameter ESKF)")
+    p.add_argument("--vpo", type=int, default=15, help="CWT voices per octave (default 15, as the paper)")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(args)
+    except KeyboardInterrupt:
+        return 0
+    except Exception as exc:
+        if args.debug:
+            raise
+        print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+
+
+def run(args) -> int:
+    import dataclasses
+
+    import dbc
+    from dbc.bus import bus_description, open_bus
+
+    from .analysis import AnalysisConfig
+    from .model import DrivetrainModel, load_model
+    from .pipeline import EcuPipeline
+    from .service import EcuService
+    from .store import Store, StoreError
+
+    if args.max_starts is not None and args.max_starts < 1:
+        raise ValueError("--max-starts must be ≥ 1")
+    if not 1.0 <= args.tick_ms <= 1000.0:
+        raise ValueError("--tick-ms must be between 1 and 1000")
+    db = dbc.load(args.dbc)
+    model = load_model(args.params) if args.params else DrivetrainModel()
+    store = None
+    from_store = False
+    if args.store:
+        store = Store(args.store)
+        try:
+            if store.load():
+                model = store.apply(model)
+                from_store = True
+        except StoreError as exc:
+            print(json.dumps({"event": "fault", "fault": f"{exc}; using the nominal parameters"}), flush=True)
+            store = Store(args.store)
+    pipeline = EcuPipeline(model=model, learn=not args.no_learn,
+                           analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
+    bus = open_bus(args)
+    service = EcuService(bus, pipeline, db=db, store=store, max_starts=args.max_starts,
+                         tick_s=args.tick_ms / 1000.0)
+
+    def stop(signum, frame):
+        service.stop_requested = True
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        service.emit({"event": "ready", **bus_description(bus), "tick_ms": args.tick_ms,
+                      "model": model.as_dict(), "from_store": from_store})
+        service.run()
+    finally:
+        bus.shutdown()
+        service.emit({"event": "stopped", **service.summary()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

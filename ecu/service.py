@@ -1,0 +1,211 @@
+"""The ECU's 20 ms tick loop: bus in, estimator, bus out.  The thin I/O edge of the pipeline.
+
+Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumulation):
+1. drain every frame received since the last tick (non-blocking recv, capped per tick);
+2. validate/decode/align them (ecu.frames) and feed the samples in sequence order to the
+   pipeline — the estimator runs on the frames' own time base, so a late tick delays results
+   but does not change them;
+3. input timeouts (no accepted frame for 3 cycles): fault flag, abort a running start, the
+   estimate is marked invalid and restarts when data returns;
+4. send EcuTorqueEstimate every tick, EcuStatus every 100 ms, the result frames after a start;
+5. count an overrun when the work ends after the deadline.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import can
+
+import dbc
+from dbc import EcuState, FaultFlag
+from dbc.codec import ProtectedEncoder
+
+from .frames import InputDecoder
+from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
+from .store import Store
+
+MAX_FRAMES_PER_TICK = 20000
+SATURATE_16 = 0xFFFF
+
+
+class ClampingEncoder(ProtectedEncoder):
+    """ProtectedEncoder that clamps values into each signal's DBC range (counting clamps)."""
+
+    def __init__(self, db, name):
+        super().__init__(db, name)
+        self.limits = {s.name: (s.minimum, s.maximum) for s in self.message.signals}
+        self.clamped = 0
+
+    def frame(self, signals: dict) -> can.Message:
+        values = {}
+        for name, value in signals.items():
+            lo, hi = self.limits[name]
+            v = 0.0 if value is None or not math.isfinite(value) else float(value)
+            if lo is not None and v < lo:
+                v, self.clamped = lo, self.clamped + 1
+            if hi is not None and v > hi:
+                v, self.clamped = hi, self.clamped + 1
+            values[name] = v
+        return can.Message(arbitration_id=self.frame_id, is_extended_id=False, data=self.encode(values))
+
+
+class EcuService:
+    def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
+                 max_starts: int | None = None, tick_s: float = 0.02, emit=None):
+        self.bus = bus
+        self.db = db if db is not None else dbc.load()
+        self.pipeline = pipeline
+        self.decoder = InputDecoder(self.db)
+        pipeline.cycle_s = pipeline.cycle_s or self.decoder.cycle_s
+        pipeline.eskf.warm(pipeline.cycle_s)      # scipy's expm stays off the ticks
+        self._warm_analysis()
+        self.store = store
+        self.max_starts = max_starts
+        self.tick_s = tick_s
+        self.emit = emit or (lambda event: print(json.dumps(event), flush=True))
+        names = (dbc.ECU_TORQUE_ESTIMATE, dbc.ECU_STATUS, dbc.ECU_RESONANCE, dbc.ECU_RESONANCE_BAND,
+                 dbc.ECU_LEARNED_PARAMS_1, dbc.ECU_LEARNED_PARAMS_2)
+        self.enc = {n: ClampingEncoder(self.db, n) for n in names}
+        self.ticks = self.overruns = self.send_errors = self.recv_errors = 0
+        self.reports = 0
+        self.timed_out: set[str] = set()
+        self.stop_requested = False
+        self.tick_cost_s: list[float] = []
+
+    def _warm_analysis(self) -> None:
+        """Run the post-start analysis once on a dummy window (first-call costs off the tick)."""
+        import numpy as np
+
+        from .analysis import Window, analyse
+
+        n = int(round(1.2 / self.pipeline.cycle_s))
+        t = np.arange(n) * self.pipeline.cycle_s
+        x = np.sin(2 * np.pi * 14.5 * t)
+        analyse(Window(self.pipeline.cycle_s, t, 50 + t, 100 + t, x, 100 * x, t > 0.8, np.zeros(n, bool)),
+                self.pipeline.model, self.pipeline.analysis_config)
+
+    # ---- output ------------------------------------------------------------------------
+    def _send(self, name: str, signals: dict) -> None:
+        try:
+            self.bus.send(self.enc[name].frame(signals))
+        except (can.CanError, OSError, ValueError):
+            self.send_errors += 1
+
+    def _send_results(self, report: StartReport) -> None:
+        a = report.analysis
+        sid = report.start_id % 64
+        if a.resonance_found:
+            self._send(dbc.ECU_RESONANCE, {
+                "ResonanceFrequency": a.resonance.frequency_hz, "ResonanceAmplitude": a.resonance.amplitude,
+                "NaturalFrequency": a.natural_frequency_hz if math.isfinite(a.natural_frequency_hz) else 0.0,
+                "DampingRatio": a.damping_ratio if math.isfinite(a.damping_ratio) else 0.0, "StartId": sid})
+            lo, hi = a.resonance.band_hz
+            self._send(dbc.ECU_RESONANCE_BAND, {"FrequencyBandLow": lo, "FrequencyBandHigh": hi, "StartId": sid})
+        m = report.model_after
+        accepted = 1 if a.learning.accepted else 0
+        self._send(dbc.ECU_LEARNED_PARAMS_1, {"Keq": m.keq, "GearRatio": m.gear_ratio, "StartId": sid,
+                                              "ParamsAccepted": accepted})
+        self._send(dbc.ECU_LEARNED_PARAMS_2, {"InertiaIsg": m.inertia_isg, "InertiaIce": m.inertia_ice, "StartId": sid})
+
+    def _send_status(self) -> None:
+        p = self.pipeline
+        state = EcuState.FAULT if self.timed_out else p.state
+        self._send(dbc.ECU_STATUS, {
+            "EcuState": int(state), "FaultFlags": int(self.fault_flags()),
+            "RejectedFrames": min(self.decoder.rejected_total, SATURATE_16),
+            "TickOverruns": min(self.overruns, SATURATE_16), "StartsReported": self.reports % 256})
+
+    def fault_flags(self) -> FaultFlag:
+        flags = self.pipeline.faults
+        if dbc.ENGINE_DATA in self.timed_out:
+            flags |= FaultFlag.ENGINE_DATA_TIMEOUT
+        if dbc.ISG_DATA in self.timed_out:
+            flags |= FaultFlag.ISG_DATA_TIMEOUT
+        bad = self.decoder.rejected
+        if bad["crc"] or bad["counter_repeated"] or bad["counter_sequence"] or bad["counter_invalid"]:
+            flags |= FaultFlag.E2E_ERROR
+        if bad["range"]:
+            flags |= FaultFlag.INPUT_RANGE
+        return flags
+
+    # ---- events ------------------------------------------------------------------------
+    def _handle(self, event) -> None:
+        if isinstance(event, StartBegun):
+            self.emit({"event": "start_begun", "start_id": event.start_id, "t": event.t})
+        elif isinstance(event, StartAborted):
+            self.emit({"event": "start_aborted", "start_id": event.start_id, "t": event.t, "reason": event.reason})
+        elif isinstance(event, StartReport):
+            self.reports += 1
+            self._send_results(event)
+            info = event.to_dict()
+            if self.store is not None:
+                try:
+                    learned = event.model_after.learned() if event.analysis.learning.accepted else None
+                    self.store.record(info, learned)
+                except OSError as exc:
+                    self.pipeline.faults |= FaultFlag.STORE_ERROR
+                    self.emit({"event": "fault", "fault": f"store write failed: {exc}"})
+            self.emit({"event": "report", **info})
+
+    # ---- the tick ----------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        decoder = self.decoder
+        for _ in range(MAX_FRAMES_PER_TICK):
+            try:
+                msg = self.bus.recv(timeout=0)
+            except (can.CanError, OSError, ValueError):
+                self.recv_errors += 1
+                decoder.rejected["malformed"] += 1
+                continue
+            if msg is None:
+                break
+            decoder.accept(msg, now)
+        for sample in decoder.pop_samples():
+            for event in self.pipeline.feed(sample):
+                self._handle(event)
+        late = set(decoder.timed_out(now))
+        for name in sorted(late - self.timed_out):
+            self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t})
+            aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{name} timeout")
+            if aborted is not None:
+                self._handle(aborted)
+        if self.timed_out and not late:
+            self.emit({"event": "fault_cleared", "t": self.pipeline.last_t})
+        if late:
+            self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
+        self.timed_out = late
+        valid = 0 if self.timed_out or not self.pipeline._initialised else 1
+        self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
+                                             "DisturbanceEst": self.pipeline.eskf.disturbance,
+                                             "EstimateValid": valid})
+        if self.ticks % max(1, round(0.1 / self.tick_s)) == 0:
+            self._send_status()
+        self.ticks += 1
+
+    def run(self, clock=time.monotonic, sleep=time.sleep) -> int:
+        deadline = clock()
+        while not self.stop_requested:
+            start = clock()
+            self.tick(start)
+            end = clock()
+            if len(self.tick_cost_s) < 100000:
+                self.tick_cost_s.append(end - start)
+            deadline += self.tick_s
+            if end > deadline:
+                self.overruns += 1
+                missed = math.floor((end - deadline) / self.tick_s)
+                deadline += missed * self.tick_s     # skip ticks we cannot catch up with
+            if self.max_starts is not None and self.reports >= self.max_starts:
+                break
+            sleep(max(0.0, deadline - clock()))
+        return 0
+
+    def summary(self) -> dict:
+        costs = sorted(self.tick_cost_s)
+        pct = lambda q: 1e3 * costs[min(len(costs) - 1, int(q * len(costs)))] if costs else None
+        return {"ticks": self.ticks, "overruns": self.overruns, "reports": self.reports,
+                "send_errors": self.send_errors, "recv_errors": self.recv_errors,
+                "tick_ms_p50": pct(0.5), "tick_ms_p99": pct(0.99), "tick_ms_max": pct(1.0),
+                "frames": self.decoder.summary()}

@@ -1,0 +1,105 @@
+"""Learned-parameter store: the model in use and a per-start history, in one JSON file.
+
+Written atomically: a temporary file in the same directory (mode 0600), flushed and fsynced,
+then `os.replace`d over the store and the directory fsynced — a reader (or the ECU after a
+SIGKILL mid-write) sees the old file or the new one, never a half-written one.  Loaded with
+`json` only (no pickle/eval), size-limited; a corrupt store is reported and the ECU falls back
+to its nominal parameters.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from .model import DrivetrainModel, ModelError
+
+VERSION = 1
+MAX_STORE_BYTES = 4 << 20
+MAX_HISTORY = 1000
+
+
+class StoreError(ValueError):
+    """The store file is unreadable or corrupt (message names the file)."""
+
+
+def _finite(value):
+    return value if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+class Store:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.history: list[dict] = []
+        self.learned: dict | None = None
+
+    def load(self) -> dict | None:
+        """Read the store; returns the learned parameter dict (or None if the file is absent)."""
+        try:
+            size = self.path.stat().st_size
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise StoreError(f"{self.path}: cannot read: {exc.strerror or exc}") from None
+        if size > MAX_STORE_BYTES:
+            raise StoreError(f"{self.path}: larger than {MAX_STORE_BYTES} bytes, not loaded")
+        try:
+            data = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as exc:
+            raise StoreError(f"{self.path}: corrupt store ({exc.__class__.__name__}: {exc})") from None
+        if not isinstance(data, dict) or data.get("version") != VERSION:
+            raise StoreError(f"{self.path}: not a version-{VERSION} ECU store")
+        learned, history = data.get("learned"), data.get("history", [])
+        if learned is not None:
+            if not isinstance(learned, dict) or set(learned) != set(DrivetrainModel.LEARNED):
+                raise StoreError(f"{self.path}: 'learned' must hold exactly {', '.join(DrivetrainModel.LEARNED)}")
+            try:
+                DrivetrainModel().with_learned(**learned)
+            except (ModelError, TypeError, ValueError) as exc:
+                raise StoreError(f"{self.path}: invalid learned parameters: {exc}") from None
+        if not isinstance(history, list):
+            raise StoreError(f"{self.path}: 'history' must be a list")
+        self.learned, self.history = learned, history[-MAX_HISTORY:]
+        return learned
+
+    def apply(self, model: DrivetrainModel) -> DrivetrainModel:
+        return model.with_learned(**self.learned) if self.learned else model
+
+    def record(self, report: dict, learned: dict | None) -> None:
+        """Append one start to the history (and the new learned set) and write atomically."""
+        entry = {"time": time.time(), **{k: report.get(k) for k in (
+            "start_id", "t_start", "t_end", "resonance_frequency_hz", "resonance_amplitude_nm",
+            "band_hz", "natural_frequency_hz", "damping_ratio", "keq", "gear_ratio", "inertia_isg",
+            "inertia_ice", "std_errors", "params_accepted", "reasons")}}
+        self.history = (self.history + [entry])[-MAX_HISTORY:]
+        if learned is not None:
+            self.learned = {k: float(v) for k, v in learned.items()}
+        self.write()
+
+    def write(self) -> None:
+        data = {"version": VERSION, "learned": self.learned, "history": self.history}
+        text = json.dumps(data, indent=1, allow_nan=False, default=_finite)
+        directory = self.path.parent if str(self.path.parent) else Path(".")
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
+        try:
+            os.fchmod(fd, 0o600)
+            with os.fdopen(fd, "w", encoding="utf-8") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.path)
+        except BaseException:
+            try:
+                os.unlink(tmp)
+            except OSError:
+                pass
+            raise
+        dir_fd = os.open(directory, os.O_RDONLY)
+        try:
+            os.fsync(dir_fd)
+        finally:
+            os.close(dir_fd)

@@ -1,0 +1,590 @@
+"""Read CAN logs into chunks of numpy arrays (shared by tools.decode and tools.analyze).
+
+Sources are file paths (any suffix python-can's ``can.LogReader`` reads, plus their
+``.gz`` variants), directories (every supported file in it, sorted by name) and ``-``
+(candump text on stdin).  Candump text (``.log``, ``.log.gz``, stdin) goes through an own
+parser that is several times faster than python-can's; the other formats are read with
+python-can, whose exceptions become :class:`LogError`.
+
+Frame semantics, per row of a :class:`FrameChunk`:
+
+* ``timestamp`` -- float64 seconds as written in the log (epoch seconds for ``candump -L``
+  and ``-t a``; relative for ``-t z``; per-frame deltas for ``-t d``; ``-t A`` dates are
+  read as local time).  Candump lines without a timestamp give **NaN**: analyses that need
+  time (tools.analyze) must report such logs instead of inventing times.
+* ``arbitration_id`` -- 11/29-bit identifier; for error frames the error class bits
+  (``can_id & CAN_ERR_MASK``), as SocketCAN delivers them.
+* ``kind`` -- 0 data, 1 error, 2 remote, 3 CAN FD (when a log sets several flags: error
+  wins over FD, FD over remote).  Kind-3 rows are counted but not decoded.  Any ID with the
+  ``CAN_ERR_FLAG`` bit (0x20000000) is an error frame, unlike python-can 4.6.1's candump
+  reader, which also wants ``CAN_ERR_BUSERROR``.
+* ``dlc`` -- payload length in bytes (requested length for remote frames, up to 64 for FD).
+* ``data`` -- (n, 8) uint8, zero padded; rows with more than 8 payload bytes are all zero
+  there and keep their full payload in ``long_payloads[row]``.
+* Candump IDs with more than 3 hex digits are extended (29-bit) even when the value is below
+  0x800, as candump prints them; standard IDs above 0x7FF are malformed.
+
+Malformed candump lines (including lines over :data:`MAX_LINE` bytes and binary junk) are
+counted in :attr:`FrameCounts.malformed_lines` and skipped; blank lines are ignored.  A
+binary log that python-can fails on yields the frames read before the failure, then raises
+:class:`LogError`; a BLF shorter than its header says adds a line to ``LogSource.warnings``.
+Memory stays bounded: candump text is parsed in 1 MiB blocks, everything is chunked.
+"""
+from __future__ import annotations
+
+import datetime
+import gzip
+import os
+import re
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+CAN_ERR_FLAG = 0x20000000
+CAN_EFF_MASK = 0x1FFFFFFF
+KIND_DATA, KIND_ERROR, KIND_REMOTE, KIND_FD = 0, 1, 2, 3
+MAX_LINE = 4096            # longer candump lines are malformed
+_BLOCK = 1 << 20           # candump text is parsed in blocks of about this many bytes
+_PYCAN = (".asc", ".blf", ".csv", ".db", ".trc")
+_GZIPPABLE = (".asc", ".blf", ".csv", ".log", ".trc")
+
+
+def _mf4_available() -> bool:
+    try:
+        import asammdf  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def supported_suffixes() -> list[str]:
+    """Suffixes readable here (``.mf4`` only when asammdf is importable)."""
+    plain = sorted(_PYCAN + (".log",) + ((".mf4",) if _mf4_available() else ()))
+    return plain + [s + ".gz" for s in _GZIPPABLE]
+
+
+class LogError(ValueError):
+    """An unreadable log: ``str(err) == "<path>: <reason>"`` (one line)."""
+
+    def __init__(self, path, reason: str):
+        self.path, self.reason = str(path), " ".join(str(reason).split())
+        super().__init__(f"{self.path}: {self.reason}")
+
+
+@dataclass
+class FrameCounts:
+    """Running totals over everything read so far (frames, not lines, except the last)."""
+    read: int = 0
+    data: int = 0
+    error_frames: int = 0
+    remote_frames: int = 0
+    fd_frames: int = 0
+    malformed_lines: int = 0
+
+    def add(self, kind: np.ndarray) -> None:
+        c = np.bincount(kind, minlength=4)
+        self.read += int(kind.size)
+        self.data += int(c[0]); self.error_frames += int(c[1])
+        self.remote_frames += int(c[2]); self.fd_frames += int(c[3])
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class FrameChunk:
+    """Frames in log order as parallel numpy arrays (see module docstring for semantics)."""
+    timestamp: np.ndarray        # float64, s
+    arbitration_id: np.ndarray   # uint32
+    is_extended: np.ndarray      # bool
+    dlc: np.ndarray              # uint8, payload bytes
+    data: np.ndarray             # uint8 (n, 8)
+    kind: np.ndarray             # uint8
+    source: str = ""
+    long_payloads: dict[int, bytes] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.kind.size)
+
+    def payload(self, i: int) -> bytes:
+        """Full payload of row ``i`` (b"" for remote frames)."""
+        if i in self.long_payloads:
+            return self.long_payloads[i]
+        return b"" if self.kind[i] == KIND_REMOTE else self.data[i, :self.dlc[i]].tobytes()
+
+
+_COLS = ("timestamp", "arbitration_id", "is_extended", "dlc", "data", "kind")
+_DTYPES = (np.float64, np.uint32, np.bool_, np.uint8, np.uint8, np.uint8)
+
+
+def _make_chunk(cols, source, long_payloads=None) -> FrameChunk:
+    arrays = [np.asarray(c, dtype=t) for c, t in zip(cols, _DTYPES)]
+    arrays[4] = arrays[4].reshape(-1, 8)
+    return FrameChunk(*arrays, source=source, long_payloads=long_payloads or {})
+
+
+def _rechunk(pieces: Iterable[FrameChunk], size: int) -> Iterator[FrameChunk]:
+    """Merge/split the pieces of one source into chunks of ``size`` frames (last shorter)."""
+    pending, total = [], 0
+
+    def merged(parts):
+        cols = [np.concatenate([getattr(p, c) for p in parts]) for c in _COLS]
+        longs, off = {}, 0
+        for p in parts:
+            longs.update({off + k: v for k, v in p.long_payloads.items()})
+            off += len(p)
+        return _make_chunk(cols, parts[0].source, longs)
+
+    try:
+        for piece in pieces:
+            if len(piece):
+                pending.append(piece); total += len(piece)
+            while total >= size:
+                whole = merged(pending) if len(pending) > 1 else pending[0]
+                cols = [getattr(whole, c) for c in _COLS]
+                longs = {k: v for k, v in whole.long_payloads.items() if k < size}
+                rest = {k - size: v for k, v in whole.long_payloads.items() if k >= size}
+                yield _make_chunk([c[:size] for c in cols], whole.source, longs)
+                pending = [_make_chunk([c[size:] for c in cols], whole.source, rest)]
+                total -= size
+    except LogError:                      # hand out what was read before the corruption
+        if total:
+            yield merged(pending) if len(pending) > 1 else pending[0]
+        raise
+    if total:
+        yield merged(pending) if len(pending) > 1 else pending[0]
+
+
+# ----------------------------------------------------------------- candump text parser
+_HEXVAL = np.full(256, 255, np.uint8)
+for _i, _c in enumerate(b"0123456789abcdef"):
+    _HEXVAL[_c] = _HEXVAL[bytes([_c]).upper()[0]] = _i
+_HEXCHARS = b"0123456789abcdefABCDEF"
+_TS_RX = re.compile(rb"\d+(?:\.\d*)?|\.\d+")
+_DATE_RX = re.compile(rb"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d(?:\.\d+)?")
+_LEN_RX = re.compile(rb"\[(\d{1,2})\]")
+
+
+def _hex(tok: bytes) -> bool:
+    return bool(tok) and not tok.translate(None, _HEXCHARS)
+
+
+def _parse_id(tok: bytes):
+    """-> (id, extended, is_error) or None."""
+    if not _hex(tok) or len(tok) > 8:
+        return None
+    val, ext = int(tok, 16), len(tok) > 3
+    if ext and val & CAN_ERR_FLAG:
+        return val & CAN_EFF_MASK, True, True
+    if val > (CAN_EFF_MASK if ext else 0x7FF):
+        return None
+    return val, ext, False
+
+
+def _parse_ts(text: bytes):
+    if _TS_RX.fullmatch(text):
+        return float(text)
+    if _DATE_RX.fullmatch(text):
+        fmt = "%Y-%m-%d %H:%M:%S" + (".%f" if b"." in text else "")
+        return datetime.datetime.strptime(text.decode(), fmt).timestamp()
+    return None
+
+
+def parse_candump_line(line: bytes):
+    """Parse one candump line (``-L``/``-l`` log format or the default view, with or
+    without ``(timestamp)``, ``-x``, ``-a``).  Returns ``(timestamp, id, extended, kind,
+    dlc, payload)``, ``False`` for a blank line, ``None`` for a malformed one.  Never raises."""
+    try:
+        return _parse_line(line)
+    except Exception:  # noqa: BLE001 - any oddity in a text line means "malformed"
+        return None
+
+
+def _parse_line(line: bytes):
+    if len(line) > MAX_LINE:
+        return None
+    toks = line.split()
+    if not toks:
+        return False
+    ts, i = float("nan"), 0
+    if toks[0][:1] == b"(":
+        while not toks[i].endswith(b")"):
+            i += 1
+            if i > 1:
+                return None
+        ts = _parse_ts(b" ".join(toks[:i + 1])[1:-1])
+        if ts is None:
+            return None
+        i += 1
+    if len(toks) < i + 2:
+        return None
+    tok = toks[i + 1]                     # toks[i] is the interface name
+    if b"#" in tok:                       # compact log format: ID#DATA, ID#R, ID##F...
+        extra = toks[i + 2:]
+        if len(extra) > 1 or (extra and extra[0] not in (b"R", b"T", b"r", b"t")):
+            return None
+        return _parse_compact(ts, tok)
+    if tok in (b"RX", b"TX"):             # candump -x: "RX - -" / "TX B E"
+        i += 3
+    return _parse_view(ts, toks[i + 1:])
+
+
+def _parse_compact(ts, tok):
+    idtok, _, rest = tok.partition(b"#")
+    ident = _parse_id(idtok)
+    if ident is None:
+        return None
+    kind, dlc = KIND_DATA, None
+    if rest[:1] == b"#":                  # CAN FD: ID##<flags><data>
+        if not _hex(rest[1:2]):
+            return None
+        kind, rest = KIND_FD, rest[2:]
+    elif rest[:1] in (b"R", b"r"):        # remote frame, optional DLC digit
+        if len(rest) > 2 or (len(rest) == 2 and not _hex(rest[1:])):
+            return None
+        kind, dlc, rest = KIND_REMOTE, int(rest[1:] or b"0", 16), b""
+    elif b"_" in rest:                    # classic 8 byte frame with len8_dlc suffix
+        rest, _, raw_dlc = rest.partition(b"_")
+        if len(rest) != 16 or len(raw_dlc) != 1 or not _hex(raw_dlc):
+            return None
+    if len(rest) % 2 or len(rest) > (128 if kind == KIND_FD else 16) or (rest and not _hex(rest)):
+        return None
+    payload = bytes.fromhex(rest.decode())
+    return _result(ts, ident, kind, len(payload) if dlc is None else dlc, payload)
+
+
+def _parse_view(ts, toks):
+    ident = _parse_id(toks[0])
+    m = _LEN_RX.fullmatch(toks[1]) if len(toks) > 1 else None
+    if ident is None or m is None:
+        return None
+    n, rest = int(m.group(1)), toks[2:]
+    fd = len(m.group(1)) == 2 or n > 8    # candump prints FD lengths as [%02d]
+    if n > 64:
+        return None
+    if rest == [b"remote", b"request"]:
+        return _result(ts, ident, KIND_REMOTE, n, b"")
+    body, tail = rest[:n], rest[n:]
+    if tail and not (tail[0][:1] == b"'" or tail[0] == b"ERRORFRAME"):
+        return None
+    payload = bytes.fromhex(b" ".join(body).decode())   # n tokens giving n bytes: all "HH"
+    if len(body) != n or len(payload) != n:
+        return None
+    return _result(ts, ident, KIND_FD if fd else KIND_DATA, n, payload)
+
+
+def _result(ts, ident, kind, dlc, payload):
+    can_id, ext, err = ident
+    return ts, can_id, ext, KIND_ERROR if err else kind, dlc, payload
+
+
+def _gather(arr: np.ndarray, start: np.ndarray, width: int) -> np.ndarray:
+    idx = np.minimum(start[:, None] + np.arange(width), arr.size - 1)
+    return arr[idx]
+
+
+def _fast_block(arr, starts, ends):
+    """Vectorised parse of the common ``(sec.frac) iface ID#DATA`` lines (classic frames,
+    single spaces).  Returns (ok mask, ts, ids, ext, dlc, data, kind) for the ok rows."""
+    n = starts.size
+
+    def locate(ch, want):
+        pos = np.flatnonzero(arr == ch)
+        line = np.searchsorted(starts, pos, "right") - 1
+        cnt = np.bincount(line, minlength=n)
+        first = np.cumsum(cnt) - cnt
+        got = [pos[np.minimum(first + k, max(pos.size - 1, 0))] if pos.size else
+               np.zeros(n, np.int64) for k in range(want)]
+        return cnt == want, got
+
+    ok = (ends - starts <= 120) & (arr[np.minimum(starts, arr.size - 1)] == ord("("))
+    one_close, (close,) = locate(ord(")"), 1)
+    one_hash, (hsh,) = locate(ord("#"), 1)
+    two_sp, (sp1, sp2) = locate(ord(" "), 2)
+    ok &= one_close & one_hash & two_sp & (sp1 == close + 1) & (sp2 > sp1 + 1) & (hsh > sp2)
+    id_len, dlen, ts_len = hsh - sp2 - 1, ends - hsh - 1, close - starts - 1
+    ok &= ((id_len == 3) | (id_len == 8)) & (dlen >= 0) & (dlen <= 16) & (dlen % 2 == 0)
+    ok &= (ts_len >= 3) & (ts_len <= 17)
+    rows = np.flatnonzero(ok)
+    id_len, dlen, ts_len = id_len[rows], dlen[rows], ts_len[rows]
+    # timestamp: exact integer of all digits, then one correctly rounded division
+    g = _gather(arr, starts[rows] + 1, 17)
+    m = np.arange(17) < ts_len[:, None]
+    dig, dot = (g >= 48) & (g <= 57) & m, (g == 46) & m
+    good = ((dig | dot) == m).all(1) & (dot.sum(1) == 1)
+    dot_at = dot.argmax(1)
+    good &= (dot_at >= 1) & (dot_at < ts_len - 1)
+    num = np.zeros(rows.size, np.int64)
+    for k in range(17):
+        num = np.where(dig[:, k], num * 10 + (g[:, k].astype(np.int64) - 48), num)
+    good &= num < 2 ** 53
+    ts = num.astype(np.float64) / 10.0 ** (ts_len - dot_at - 1)
+    # identifier and payload hex digits
+    h = _HEXVAL[_gather(arr, sp2[rows] + 1, 8)]
+    m = np.arange(8) < id_len[:, None]
+    good &= ((h < 16) | ~m).all(1)
+    val = np.zeros(rows.size, np.int64)
+    for k in range(8):
+        val = np.where(m[:, k], val * 16 + h[:, k], val)
+    h = _HEXVAL[_gather(arr, hsh[rows] + 1, 16)]
+    m = np.arange(16) < dlen[:, None]
+    good &= ((h < 16) | ~m).all(1)
+    h = np.where(m, h, 0).astype(np.uint8)
+    data = (h[:, 0::2] << 4) | h[:, 1::2]
+    ext = id_len == 8
+    err = ext & ((val & CAN_ERR_FLAG) != 0)
+    good &= err | (val <= np.where(ext, CAN_EFF_MASK, 0x7FF))
+    ok[rows[~good]] = False
+    s = good
+    return (ok, ts[s], np.where(err, val & CAN_EFF_MASK, val)[s], ext[s], (dlen // 2)[s],
+            data[s], np.where(err, KIND_ERROR, KIND_DATA)[s])
+
+
+def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
+    """Parse complete candump lines in ``buf`` (ending with a newline, except at EOF)."""
+    arr = np.frombuffer(buf, np.uint8)
+    nl = np.flatnonzero(arr == 10)
+    starts = np.concatenate(([0], nl + 1))
+    ends = np.concatenate((nl, [arr.size]))
+    if starts[-1] == arr.size:            # no partial last line
+        starts, ends = starts[:-1], ends[:-1]
+    ends = ends - ((ends > starts) & (arr[np.maximum(ends - 1, 0)] == 13))
+    ok, *fast = _fast_block(arr, starts, ends)
+    n = starts.size
+    cols = [np.zeros(n, t) for t in _DTYPES[:4]] + [np.zeros((n, 8), np.uint8), np.zeros(n, np.uint8)]
+    for col, vals in zip(cols, fast):
+        col[ok] = vals
+    rows, results, err_rows = [], [], set()
+    for i in np.flatnonzero(~ok & (ends > starts)).tolist():   # empty lines: skipped
+        line = buf[starts[i]:ends[i]]
+        res = parse_candump_line(line)
+        if res:
+            rows.append(i); results.append(res)
+            if res[3] == KIND_ERROR:
+                err_rows.add(i)
+        elif res is None and not (line[:1] == b"\t" and i and (
+                i - 1 in err_rows or (ok[i - 1] and cols[5][i - 1] == KIND_ERROR))):
+            counts.malformed_lines += 1   # (a tab line after an error frame: candump -e text)
+    keep, longs = ok, {}
+    if rows:
+        idx = np.array(rows)
+        ts, ids, ext, kind, dlc, payloads = zip(*results)
+        for col, vals in zip(cols, (ts, ids, ext, dlc)):
+            col[idx] = vals
+        cols[5][idx] = kind
+        cols[4][idx] = np.frombuffer(b"".join(p.ljust(8, b"\0") if len(p) <= 8 else bytes(8)
+                                              for p in payloads), np.uint8).reshape(-1, 8)
+        keep = ok.copy()
+        keep[idx] = True
+        new_row = np.cumsum(keep) - 1
+        longs = {int(new_row[i]): p for i, p in zip(rows, payloads) if len(p) > 8}
+    return _make_chunk([c[keep] for c in cols], source, longs)
+
+
+def _read_candump(stream, counts: FrameCounts, source: str) -> Iterator[FrameChunk]:
+    read = getattr(stream, "read1", stream.read)
+    carry, skipping = b"", False
+    while True:
+        block = read(_BLOCK)
+        if not block:
+            break
+        if skipping:                      # inside an over-long line: drop up to newline
+            j = block.find(b"\n")
+            if j < 0:
+                continue
+            block, skipping = block[j + 1:], False
+        buf = carry + block
+        j = buf.rfind(b"\n")
+        carry = buf[j + 1:]
+        if len(carry) > MAX_LINE:
+            counts.malformed_lines += 1
+            carry, skipping = b"", True
+        if j >= 0:
+            yield _parse_block(buf[:j + 1], counts, source)
+    if carry:
+        yield _parse_block(carry, counts, source)
+
+
+# ------------------------------------------------------------- python-can based formats
+def _message_kind(m) -> int:
+    if m.is_error_frame:
+        return KIND_ERROR
+    if m.is_fd or len(m.data) > 8:
+        return KIND_FD
+    return KIND_REMOTE if m.is_remote_frame else KIND_DATA
+
+
+def _open_pycan(path: Path):
+    import can
+    try:
+        return can.LogReader(str(path))
+    except Exception as exc:  # noqa: BLE001
+        raise LogError(path, f"cannot open: {type(exc).__name__}: {exc}") from exc
+
+
+def _read_pycan(path: Path, size: int, warnings: list[str]) -> Iterator[FrameChunk]:
+    """Convert python-can messages; corruption yields what was read, then LogError."""
+    reader = _open_pycan(path)
+    cols, longs, total = [[] for _ in range(6)], {}, 0
+    ts_a, id_a, ext_a, dlc_a, data_a, kind_a = (c.append for c in cols)
+    try:
+        for m in reader:
+            kind, payload = _message_kind(m), bytes(m.data or b"")
+            if len(payload) > 8:
+                longs[len(cols[0])] = payload
+            ts_a(m.timestamp); id_a(m.arbitration_id); ext_a(m.is_extended_id); kind_a(kind)
+            dlc_a(min(m.dlc if kind == KIND_REMOTE else len(payload), 255))
+            data_a(payload.ljust(8, b"\0") if len(payload) <= 8 else bytes(8))
+            total += 1
+            if len(cols[0]) >= size:
+                yield _chunk_from_lists(cols, longs, path)
+                longs = {}
+    except Exception as exc:  # noqa: BLE001
+        if cols[0]:
+            yield _chunk_from_lists(cols, longs, path)
+        raise LogError(path, f"corrupt or unsupported content after frame {total}: "
+                             f"{type(exc).__name__}: {exc}") from exc
+    finally:
+        try:
+            reader.stop()
+        except Exception:  # noqa: BLE001
+            pass
+    if cols[0]:
+        yield _chunk_from_lists(cols, longs, path)
+    declared = getattr(reader, "file_size", None)
+    if path.suffix.lower() == ".blf" and declared and declared > path.stat().st_size:
+        warnings.append(f"{path}: truncated BLF: header says {declared} bytes, "
+                        f"file has {path.stat().st_size}; frames after the cut are lost")
+
+
+def _chunk_from_lists(cols, longs, path) -> FrameChunk:
+    data = np.frombuffer(b"".join(cols[4]), np.uint8)
+    chunk = _make_chunk(cols[:4] + [data, cols[5]], str(path), dict(longs))
+    for c in cols:
+        c.clear()
+    return chunk
+
+
+# ------------------------------------------------------------------------ public API
+def _log_format(path: Path) -> str:
+    """Lower-case format suffix of ``path`` (``.log`` for ``x.log.gz``); LogError if unknown."""
+    suffixes = [s.lower() for s in path.suffixes]
+    fmt = suffixes[-2] if len(suffixes) >= 2 and suffixes[-1] == ".gz" else path.suffix.lower()
+    gz = path.suffix.lower() == ".gz"
+    if fmt == ".mf4" and not gz and not _mf4_available():
+        raise LogError(path, "reading .mf4 needs asammdf: pip install asammdf")
+    if fmt not in (_GZIPPABLE if gz else _PYCAN + (".log", ".mf4")):
+        raise LogError(path, "unsupported log format; supported: " + " ".join(supported_suffixes()))
+    return fmt
+
+
+def expand_sources(sources) -> list:
+    """Paths, directories (their supported files, sorted), ``-`` and binary streams, in order.
+    Raises LogError for a missing path, an unknown suffix or a directory without logs."""
+    if isinstance(sources, (str, os.PathLike)) or hasattr(sources, "read"):
+        sources = [sources]
+    out = []
+    for src in sources:
+        if hasattr(src, "read") or src == "-":
+            out.append(src)
+            continue
+        path = Path(src)
+        if path.is_dir():
+            found = []
+            for p in sorted(path.iterdir()):
+                try:
+                    if p.is_file():
+                        _log_format(p)
+                        found.append(p)
+                except LogError:
+                    continue
+            if not found:
+                raise LogError(path, "directory holds no supported log file ("
+                               + " ".join(supported_suffixes()) + ")")
+            out.extend(found)
+        elif not path.exists():
+            raise LogError(path, "no such file or directory")
+        else:
+            _log_format(path)
+            out.append(path)
+    return out
+
+
+class LogSource:
+    """Iterator of :class:`FrameChunk` over several sources, with totals in ``counts``.
+
+    ``LogSource(paths)`` validates every source at once (LogError); iteration reads them in
+    order, one after the other, at most ``chunk_size`` frames per chunk (chunks never span
+    two sources).  ``counts`` (:class:`FrameCounts`) and ``warnings`` (one-line strings,
+    e.g. a truncated BLF) grow while iterating.  ``stdin`` replaces ``sys.stdin.buffer``
+    for the ``-`` source.
+    """
+
+    def __init__(self, sources, chunk_size: int = 262144, stdin=None):
+        if chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
+        self.sources = expand_sources(sources)
+        self.chunk_size = chunk_size
+        self.counts = FrameCounts()
+        self.warnings: list[str] = []
+        self._stdin = stdin
+        self._gen = None
+
+    def __iter__(self) -> "LogSource":
+        return self
+
+    def __next__(self) -> FrameChunk:
+        if self._gen is None:
+            self._gen = self._generate()
+        return next(self._gen)
+
+    def _generate(self) -> Iterator[FrameChunk]:
+        for src in self.sources:
+            for chunk in _rechunk(self._pieces(src), self.chunk_size):
+                self.counts.add(chunk.kind)
+                yield chunk
+
+    def _pieces(self, src) -> Iterator[FrameChunk]:
+        if src == "-" or hasattr(src, "read"):
+            stream = src if src != "-" else (self._stdin or sys.stdin.buffer)
+            yield from _read_candump(stream, self.counts, "<stdin>" if src == "-" else "<stream>")
+            return
+        if _log_format(src) != ".log":
+            yield from _read_pycan(src, self.chunk_size, self.warnings)
+            return
+        gz = src.suffix.lower() == ".gz"
+        try:
+            with (gzip.open(src, "rb") if gz else open(src, "rb")) as stream:
+                yield from _read_candump(stream, self.counts, str(src))
+        except (OSError, EOFError, gzip.BadGzipFile) as exc:
+            raise LogError(src, f"{type(exc).__name__}: {exc}") from exc
+
+
+def read_frames(sources, chunk_size: int = 262144, stdin=None) -> LogSource:
+    """Chunks of frames from ``sources``; the returned iterator carries ``.counts``."""
+    return LogSource(sources, chunk_size=chunk_size, stdin=stdin)
+
+
+def iter_can_messages(sources, stdin=None) -> Iterator["can.Message"]:  # noqa: F821
+    """``can.Message`` objects in log order (for replay).  Candump text goes through the
+    fast parser (error frames classified as described above; no channel kept); other
+    formats yield python-can's own messages.  Raises LogError like :class:`LogSource`."""
+    import can
+    for src in expand_sources(sources):
+        if src != "-" and not hasattr(src, "read") and _log_format(src) != ".log":
+            reader = _open_pycan(src)
+            try:
+                yield from reader
+            except Exception as exc:  # noqa: BLE001
+                raise LogError(src, f"{type(exc).__name__}: {exc}") from exc
+            continue
+        for chunk in LogSource([src], chunk_size=65536, stdin=stdin):
+            ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
+            for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
+                yield can.Message(timestamp=ts[i], arbitration_id=ids[i], is_extended_id=ext[i],
+                                  is_error_frame=kind == KIND_ERROR, is_remote_frame=kind == KIND_REMOTE,
+                                  is_fd=kind == KIND_FD, dlc=dlc, data=chunk.payload(i),
+                                  check=False)
