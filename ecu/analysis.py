@@ -28,6 +28,7 @@ class AnalysisConfig:
     max_fn_vs_peak: float = 0.15       # |f_n − f_peak|/f_peak above this: inconsistent, reject
     detrend: str = "highpass"          # quasi-static torque out before the CWT (see ecu.cwt)
     excitation_order: float | None = None   # search only near this engine order (None: global max)
+    main_order: float = 2.0            # the engine's main excitation order (4-cyl, 4-stroke)
     bounds: LearningBounds = field(default_factory=LearningBounds)
 
 
@@ -155,6 +156,15 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
     except ValueError as exc:
         res = cwt.Resonance(math.nan, math.nan, math.nan, (math.nan, math.nan), math.nan,
                             (math.nan, math.nan), math.nan, (), str(exc))
+    if res.reason is None and config.main_order:
+        # a resonance of the start-up must have been excited: the main engine order has to
+        # sweep past it (2 × crank frequency for a four-cylinder four-stroke engine)
+        top = config.main_order * float(np.max(window.engine_speed)) / (2 * math.pi)
+        if top < res.frequency_hz:
+            res = cwt.Resonance(math.nan, math.nan, math.nan, (math.nan, math.nan), math.nan,
+                                (math.nan, math.nan), res.peak_bin_hz, res.grid_hz,
+                                f"the engine's order {config.main_order:g} never reached the peak at "
+                                f"{res.frequency_hz:.2f} Hz (max {top:.2f} Hz)")
     if res.reason:
         reasons.append(f"no resonance: {res.reason}")
     learning = learn(window, model, config)

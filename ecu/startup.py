@@ -7,7 +7,8 @@ Pure logic on samples (engine speed rpm, ISG torque N·m, fuel injection flag or
   trigger are kept by the pipeline);
 * it is fired at the first sample with fuel injection on (or, for logs without that signal, at
   n ≥ `fired_fraction`·`idle_speed_rpm`);
-* it ends `settle_s` after firing (the ISG has backed off and the speed settled);
+* it ends `settle_s` after firing (the ISG has backed off and the speed settled), provided the
+  engine ran up to `min_run_up_fraction` of the idle speed;
 * it is aborted — no result — on a stall (n back below `stall_speed_rpm` after cranking), a
   window longer than `max_window_s`, or an input timeout (reported by the caller).
 """
@@ -29,6 +30,7 @@ class StartConfig:
     pre_trigger_s: float = 0.05
     min_crank_s: float = 0.15
     max_window_s: float = 3.0
+    min_run_up_fraction: float = 0.6    # a start must reach 60 % of the idle speed
 
 
 class StartDetector:
@@ -81,6 +83,9 @@ class StartDetector:
         if fuel is False:
             return self._abort("fuel injection stopped during the start")
         if t - self.t_fired >= c.settle_s:
+            if self.peak_rpm < c.min_run_up_fraction * c.idle_speed_rpm:
+                return self._abort("engine did not run up (peak %.0f rpm, idle %.0f rpm)"
+                                   % (self.peak_rpm, c.idle_speed_rpm))
             self.phase, self.rest_since = "unarmed", None
             return "end"
         return None
