@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import cwt
-from .learning import LearningBounds, LearningResult, fit_engine_side, fit_isg_side, two_dof_mode
+from .learning import (LearningBounds, LearningResult, fit_chain_damping, fit_engine_side, fit_isg_side,
+                       two_dof_mode)
 from .model import DrivetrainModel
 
 
@@ -23,6 +24,8 @@ class AnalysisConfig:
     f_max_hz: float = 40.0            # also capped at 0.74 × Nyquist (CWT accuracy limit)
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
     stage2_margin: float = 1.3         # ISG rows need |T̂| > margin·K1·θd (damper stage 2)
+    skip_after_take_up_s: float = 0.0
+    fit_damping: bool = False  # ISG rows start this long after the first stage-2 sample
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
     max_fn_vs_peak: float = 0.15       # |f_n − f_peak|/f_peak above this: inconsistent, reject
@@ -96,27 +99,42 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         shaft = ratio * (j_isg * dm_i - u)
         sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking
         stage2 = unfired & (sign * shaft > config.stage2_margin * t_b)
+        first = np.flatnonzero(stage2)
+        if first.size and config.skip_after_take_up_s > 0:
+            # the take-up of the lash ends in tooth impacts and rattle: skip it
+            stage2[:first[0] + round(config.skip_after_take_up_s / ts)] = False
         rows_isg = _rows(stage2)
         if previous is not None and np.array_equal(rows_isg, previous):
             break
         previous = rows_isg
         if rows_isg.sum() < bounds.min_rows:
             return LearningResult(False, f"too few samples in damper stage 2 while cranking ({int(rows_isg.sum())})")
-        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg)
+        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg, damping=config.fit_damping)
         j_isg, alpha, beta = th[0], th[1], th[2]
         if not (alpha > 0 and beta > 0 and j_isg > 0):
             return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
                                   % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
         ratio = alpha / beta
     j_isg, alpha, beta, _, gamma, delta = th
+    if not config.fit_damping:
+        gamma = fit_chain_damping(ts, m_e, m_i, u, th, rows_isg) / (alpha / beta)
+        delta = gamma / (alpha / beta)
     ratio, keq = alpha / beta, alpha * alpha / beta
+    # unfired rows; the compression harmonics are functions of the (known) crank angle, so they
+    # need no Nyquist limit (the kernel's sinc² attenuation is modelled), but each order costs two
+    # unknowns: use the most orders the rows support (50 Hz: 11 rows → orders 2 and 4)
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
     rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
-    if rows_ice.sum() < bounds.min_rows:
-        return LearningResult(False, f"too few unfired samples between {lo:.0f} and {hi:.0f} rpm ({int(rows_ice.sum())})",
-                              condition=cond, rows_isg=n_isg)
-    (th2, std2, cond2), n_ice = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, config.compression_orders)
+    orders = tuple(config.compression_orders)
+    while len(orders) > 1 and rows_ice.sum() < 3 + 2 * len(orders) + 4:
+        orders = orders[:-1]
+    if rows_ice.sum() < 3 + 2 * len(orders) + 4:
+        # not enough unfired data: J_ICE is left to the resonance peak
+        return LearningResult(False, f"too few unfired samples between {lo:.0f} and {hi:.0f} rpm "
+                                     f"({int(rows_ice.sum())}) for J_ICE", keq, ratio, j_isg, math.nan,
+                              std_errors=dict(std), rows_isg=n_isg, condition=cond, ice_method="none")
+    (th2, std2, cond2), n_ice = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, orders)
     j_ice, engine_damping = th2[0], th2[2]
     std = {**std, **std2}
     fn, zeta = two_dof_mode(keq, ratio, j_isg, max(j_ice, 1e-12), shaft_damping=gamma * ratio,
@@ -135,6 +153,22 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         reason = f"ill-conditioned regression (condition {max(cond, cond2):.2g})"
     return LearningResult(reason is None, reason, keq, ratio, j_isg, j_ice, fn, zeta, std,
                           n_isg, n_ice, max(cond, cond2))
+
+
+def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) -> LearningResult:
+    """The paper's route for J_ICE (eq. 26 with the corrected eq. 25), used when the engine
+    equation has too few unfired samples: J_ICE = 1/(ω²/Keq − 1/(i²·J_ISG)) with ω the CWT
+    peak.  The peak sits ~0.5-5 % off the natural frequency, and J_ICE moves ~3.4 % per 1 %."""
+    w2 = (2 * math.pi * f_peak) ** 2
+    denom = w2 / lr.keq - 1.0 / (lr.gear_ratio ** 2 * lr.inertia_isg)
+    if not denom > 0:
+        return lr
+    j_ice = 1.0 / denom
+    lo_b, hi_b = config.bounds.inertia_ice
+    accepted = lo_b <= j_ice <= hi_b
+    return LearningResult(accepted, None if accepted else f"inertia_ice = {j_ice:.4g} implausible",
+                          lr.keq, lr.gear_ratio, lr.inertia_isg, j_ice, f_peak, math.nan,
+                          lr.std_errors, lr.rows_isg, 0, lr.condition, "resonance peak")
 
 
 def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = AnalysisConfig()) -> StartAnalysis:
@@ -168,6 +202,8 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
     if res.reason:
         reasons.append(f"no resonance: {res.reason}")
     learning = learn(window, model, config)
+    if learning.ice_method == "none" and res.reason is None and estimate_ok:
+        learning = _ice_from_peak(learning, res.frequency_hz, config)
     fn, zeta = learning.natural_frequency_hz, learning.damping_ratio
     if learning.accepted and res.reason is None and estimate_ok and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
         learning = LearningResult(False, f"natural frequency {fn:.2f} Hz inconsistent with the resonance at "

@@ -21,11 +21,14 @@ Corrections to the paper, each selectable so that its variant stays comparable:
 * `DrivetrainModel.chain="piecewise"` (default) vs the paper's `"linear"`.
 Covariance update in Joseph form, symmetrised.
 
-Tuning (measured with tools/paper.py on the default start at 100 Hz, see reports/paper.md):
-q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine torque pulsates at twice the crank
-frequency by ±100 N·m); q_T = 1 (N·m)²/s model-error torque on each inertia; σ = 0.5 rpm per
-speed (quantisation 0.125 rpm is 0.036 rpm rms; the rest covers sensor noise).  The RMSE is
-flat within ±3 % for q_f in 1e5…1e8 and σ in 0.1…2 rpm.
+Tuning (tools/paper.py --tune; default drivetrain, 100 Hz, three consecutive starts, damper-
+torque RMSE over the start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine
+torque pulsates at twice the crank frequency by ±100 N·m; flat for 1e5…1e8); model-error
+torques q_T = 300 on J_ICE and 100 (N·m)²/s on J_ISG; twist random walk q_θ = 0.01 rad²/s (the
+kinematics θ̇ = ω_ICE − ω_ISG/i amplify a gear-ratio error by the ISG speed: 0.02 % of i is
+0.03 rad/s at 3000 rpm); σ = 0.5 rpm per speed (quantisation 0.125 rpm is 0.036 rpm rms).
+Measured RMSE, starts 1/2/3: q_T,ISG = 100, q_θ = 0.01: 2.58/4.58/2.93 N·m; q_θ = 0.001:
+2.63/5.49/12.05; q_T,ISG = 300, q_θ = 0.01: 2.59/5.34/15.59; q_T,ISG = 10: 4.66/4.62/2.50.
 """
 from __future__ import annotations
 
@@ -44,12 +47,13 @@ SUBSTEPS = 4
 class EskfTuning:
     q_disturbance: float = 2.5e6     # (N·m)²/s, random-walk density of f
     q_torque: float = 300.0          # (N·m)²/s, model-error torque on J_ICE
-    q_torque_isg: float = 300.0      # (N·m)²/s, model-error torque on J_ISG
+    q_torque_isg: float = 100.0      # (N·m)²/s, model-error torque on J_ISG
     q_twist: float = 1e-2            # rad²/s, kinematic model error of θ̇ (e.g. a wrong gear ratio)
     speed_sigma_rpm: float = 0.5     # measurement noise σ of each speed
     discretisation: str = "exact"    # exact | euler
     speed_model: str = "mean"        # mean | point
     torque_limit_nm: float = 1500.0  # |T̂_shf| beyond this is not physical: θ̂ is held at the limit
+    lash_anchor_nm: float = 40.0     # in the gap while the ISG side carries more than this: re-anchor θ̂
 
     def __post_init__(self):
         if self.discretisation not in ("exact", "euler"):
@@ -120,9 +124,9 @@ class Eskf:
         self._bounds = [s[1] for s in self._segments[:-1]]
         self._cache: dict = {}
 
-    def reset(self, engine_speed: float = 0.0, isg_speed: float = 0.0) -> None:
+    def reset(self, engine_speed: float = 0.0, isg_speed: float = 0.0, twist: float = 0.0) -> None:
         self.x = np.zeros(4)
-        self.x[0], self.x[1] = engine_speed, isg_speed
+        self.x[0], self.x[1], self.x[2] = engine_speed, isg_speed, twist
         sigma_w = 20.0 / RPM_PER_RAD_S
         self.P = np.diag([sigma_w ** 2, sigma_w ** 2, 0.05 ** 2, 200.0 ** 2])
         self.x_prior = self.x_post = np.concatenate([self.x, [engine_speed, isg_speed]])
@@ -130,6 +134,12 @@ class Eskf:
         self.nis = 2.0
         self.saturated = 0
         self.saturated_steps = 0
+        self.anchors = 0
+        self._prev_isg_speed = None
+
+    def widen_twist(self, sigma_rad: float) -> None:
+        """Add σ² to the twist variance (e.g. the lash position is unknown when cranking begins)."""
+        self.P[2, 2] += sigma_rad ** 2
 
     def warm(self, ts: float) -> None:
         """Precompute the matrices of every segment for interval ts (keeps scipy off the tick)."""
@@ -197,6 +207,28 @@ class Eskf:
         self.x = s[:4].copy()
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         self._limit_twist()
+        self._anchor_in_gap(ts, isg_torque, isg_speed)
+
+    def _anchor_in_gap(self, ts: float, isg_torque: float, isg_speed: float) -> None:
+        """Inside the backlash gap the chain torque does not depend on θ, so no innovation can move
+        θ̂ (zero Jacobian): a wrong flank at crank start would persist.  When θ̂ is in the gap but
+        the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the last two mean
+        speeds, θ̂ is re-anchored on the characteristic at that torque."""
+        prev, self._prev_isg_speed = self._prev_isg_speed, isg_speed
+        if prev is None or self._segments[self.segment(self.x[2])][2] != 0.0:
+            return
+        m = self.model
+        implied = m.gear_ratio * (m.inertia_isg * (isg_speed - prev) / ts - isg_torque)
+        if abs(implied) < self.tuning.lash_anchor_nm:
+            return
+        for a, b, slope, offset in self._segments:
+            if slope > 0:
+                th = (implied - offset) / slope
+                if a <= th <= b:
+                    self.x[2] = th
+                    self.P[2, 2] = max(self.P[2, 2], (0.2 * abs(implied) / slope) ** 2)
+                    self.anchors += 1
+                    return
 
     def _limit_twist(self) -> None:
         """Hold θ̂ where |T_shf| = torque_limit.  A model that contradicts the sensors (a gear

@@ -49,6 +49,7 @@ class LearningResult:
     rows_isg: int = 0
     rows_ice: int = 0
     condition: float = math.nan
+    ice_method: str = "engine equation"   # or "resonance peak" (the paper's route, eq. 26 corrected)
 
     def params(self) -> dict:
         return {"keq": self.keq, "gear_ratio": self.gear_ratio,
@@ -88,6 +89,17 @@ def _std(jacobian: np.ndarray, cov: np.ndarray) -> float:
     return float(math.sqrt(max(jacobian @ cov @ jacobian, 0.0)))
 
 
+def block_indicators(mask: np.ndarray) -> np.ndarray:
+    """Columns of 0/1: one per contiguous run of True in mask (at least one column)."""
+    mask = np.asarray(mask, bool)
+    starts = np.flatnonzero(mask & ~np.r_[False, mask[:-1]])
+    ids = np.cumsum(mask & ~np.r_[False, mask[:-1]]) - 1
+    cols = np.zeros((len(mask), max(len(starts), 1)))
+    rows = np.flatnonzero(mask)
+    cols[rows, ids[rows]] = 1.0
+    return cols
+
+
 def kernel_average(a: np.ndarray) -> np.ndarray:
     """(a[k−1] + 10·a[k] + a[k+1])/12 for k = 1…n−2."""
     return (a[:-2] + 10.0 * a[1:-1] + a[2:]) / 12.0
@@ -100,33 +112,60 @@ def _sinc2(x):
     return out
 
 
-def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask):
+def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
-    rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns (J_ISG, α, β, c, γ, δ)
-    with standard errors and the condition number.
+    rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
+    standard errors of J_ISG, Keq and i, condition number), rows used.  `damping` adds the
+    chain and ISG damping regressors γ·m̄_E − δ·m̄_I (nearly collinear with the angle terms
+    over one crank: they make Keq and J_ISG scatter by ±8 % between starts; off by default).
     """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
     a_e = np.cumsum(m_e) * ts
     a_i = np.cumsum(m_i) * ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
     u_bar = 0.5 * (u[1:-1] + u[2:])
-    # the differenced speed (the noisy term) is the dependent variable, so speed noise does not
-    # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG
-    x = np.column_stack([u_bar, kernel_average(a_e), -kernel_average(a_i), np.ones_like(dm_i),
-                         0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])])
     sel = np.asarray(rows_mask, bool)
+    # the differenced speed (the noisy term) is the dependent variable, so speed noise does not
+    # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
+    # One intercept per contiguous block of rows: between blocks the teeth may have crossed the
+    # backlash gap (the chain's offset then changes by 2·θg·Keq ≈ 55 N·m).
+    cols = [u_bar, kernel_average(a_e), -kernel_average(a_i)]
+    if damping:
+        cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
+    blocks = block_indicators(sel)
+    x = np.column_stack(cols + [blocks])
     g, cov, cond = _lstsq(x[sel], dm_i[sel])
     j = 1.0 / g[0]
-    theta = np.concatenate([[j], g[1:] * j])       # J_ISG, α, β, c, γ, δ
+    gamma, delta = (g[3] * j, g[4] * j) if damping else (0.0, 0.0)
+    theta = np.array([j, g[1] * j, g[2] * j, g[len(cols)] * j, gamma, delta])
     keq, ratio = g[1] ** 2 / (g[0] * g[2]), g[1] / g[2]
-    z = np.zeros(len(g))
+    z = np.zeros(len(g) - 3)
     std = {
-        "inertia_isg": _std(np.r_[-1.0 / g[0] ** 2, z[1:]], cov),
-        "keq": _std(np.r_[-keq / g[0], 2 * keq / g[1], -keq / g[2], z[3:]], cov),
-        "gear_ratio": _std(np.r_[0.0, 1.0 / g[2], -g[1] / g[2] ** 2, z[3:]], cov),
+        "inertia_isg": _std(np.r_[-1.0 / g[0] ** 2, 0.0, 0.0, z], cov),
+        "keq": _std(np.r_[-keq / g[0], 2 * keq / g[1], -keq / g[2], z], cov),
+        "gear_ratio": _std(np.r_[0.0, 1.0 / g[2], -g[1] / g[2] ** 2, z], cov),
     }
     return (theta, std, cond), int(sel.sum())
+
+
+def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, rows_mask) -> float:
+    """Chain damping C (N·m·s/rad) from the ISG-side residual with J_ISG, α, β, c held fixed:
+    J_ISG·ω̇_ISG − ū − α·Ā_E + β·Ā_I − c = (C/i)·θ̇, θ̇ ≈ m̄_E − m̄_I/i.  One regressor, so the
+    collinearity that spoils a joint fit does not arise."""
+    m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
+    j, alpha, beta = theta[0], theta[1], theta[2]
+    i = alpha / beta
+    sel = np.asarray(rows_mask, bool)
+    a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
+    dm_i = (m_i[2:] - m_i[1:-1]) / ts
+    u_bar = 0.5 * (u[1:-1] + u[2:])
+    resid = j * dm_i - u_bar - alpha * kernel_average(a_e) + beta * kernel_average(a_i)
+    blocks = block_indicators(sel)
+    twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
+    x = np.column_stack([twist_rate, blocks])
+    g, _, _ = _lstsq(x[sel], resid[sel])
+    return float(g[0] * i)
 
 
 def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg, gear_ratio,

@@ -86,6 +86,7 @@ class EcuPipeline:
         self.start_id = 0
         self.reports: list[StartReport] = []
         self._initialised = False
+        self._flank = 0.0
         self._history = deque(maxlen=256)       # recent samples, for the pre-trigger part
         self._window = None
         self._t_begin = None
@@ -130,11 +131,19 @@ class EcuPipeline:
         was_armed = self.detector.phase == "armed"
         change = self.detector.update(sample.t, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
                                       sample.fuel_injection)
+        torque = self.eskf.damper_torque
+        if abs(torque) > 10.0 and self.eskf.valid:
+            self._flank = 1.0 if torque > 0 else -1.0
         if self.detector.phase == "armed" and not was_armed:
-            # engine at rest: the chain is unloaded, so the twist restarts at zero (clears any
-            # drift or saturation of the last run)
-            self.eskf.reset(sample.engine_speed, sample.isg_speed)
+            # engine at rest: the chain is unloaded and the teeth rest on the flank the last
+            # torque pushed them to, so the twist restarts there (±θg; 0 if unknown).  This also
+            # clears any drift or saturation of the last run.  (Restarting at 0, mid-gap, costs
+            # ~27 N·m of bias during the next crank: θg·Keq.)
+            self.eskf.reset(sample.engine_speed, sample.isg_speed, self._flank * self.model.backlash_angle)
         if change == "begin":
+            # at rest the engine rocks in its compression wells and the teeth may rattle to
+            # either flank: let the filter relocate the twist anywhere across the gap
+            self.eskf.widen_twist(2.0 * self.model.backlash_angle)
             self.start_id += 1
             self.state = EcuState.START_IN_PROGRESS
             self.faults &= ~FaultFlag.START_ABORTED
