@@ -45,6 +45,7 @@ class StartReport:
     model_before: DrivetrainModel
     model_after: DrivetrainModel
     samples: int
+    window: Window | None = field(default=None, repr=False, compare=False)   # the analysed samples
 
     def to_dict(self) -> dict:
         """The `tools.analyze --json` start schema."""
@@ -194,7 +195,7 @@ class EcuPipeline:
                 self.eskf.warm(cycle)
         else:
             self.faults |= FaultFlag.LEARNING_REJECTED
-        report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows))
+        report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows), window)
         self.reports.append(report)
         self.state = EcuState.REPORTED
         return report
