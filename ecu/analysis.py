@@ -25,7 +25,8 @@ class AnalysisConfig:
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
     stage2_margin: float = 1.3         # ISG rows need |T̂| > margin·K1·θd (damper stage 2)
     skip_after_take_up_s: float = 0.0
-    fit_damping: bool = False  # ISG rows start this long after the first stage-2 sample
+    fit_damping: bool = False
+    prefilter_passes: int = 0          # binomial low-pass passes on the regression (learning.prefilter)  # ISG rows start this long after the first stage-2 sample
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
     max_fn_vs_peak: float = 0.15       # |f_n − f_peak|/f_peak above this: inconsistent, reject

@@ -5,21 +5,36 @@ feed the estimator the same samples for the same frames.
 
 Validation, in order (each rejection is counted by reason, never decoded as data): error and
 remote frames, CAN FD frames, IDs that are not an input of this ECU (contract outputs and
-PlantTruth are ignored and counted apart), wrong DLC, E2E CRC, E2E alive counter (repeated,
-wrong sequence), decoding, non-finite or out-of-range values (outside the DBC's min/max).
+PlantTruth are ignored and counted apart), wrong DLC, E2E CRC, a non-finite timestamp, E2E
+alive counter (invalid, repeated, wrong sequence), decoding, non-finite or out-of-range values
+(outside the DBC's min/max).
 
 Alignment: EngineData and IsgData are sent by different nodes, each with its own alive
 counter.  The receiver unwraps each counter into a sequence number (E2E tells how many frames
 were lost in between) and pairs the two streams by sequence: the offset between the streams is
-taken once, from the first pair whose timestamps are within half a cycle, and kept until a
-stream restarts.  A sample is the pair (ω_ICE, ω_ISG, T_ISG) of one cycle, stamped with the
-later frame's timestamp; its interval dt is the sequence step × the DBC cycle time.  So arrival
-jitter, reordering within the hold-back and late ticks change nothing, and lost frames give
-dt = n·cycle.  Samples leave in sequence order; a slot whose partner never comes is dropped
-once a later slot of the same stream is complete.
+the one whose pairs have the smallest median timestamp difference (below half a cycle) over at
+least MIN_PAIRS pairs — one pair is not enough when arrival jitter approaches half a cycle — and
+is kept until a stream restarts.  A sample is the pair (ω_ICE, ω_ISG, T_ISG) of one cycle,
+stamped with the later frame's timestamp; its interval dt is the sequence step × the DBC cycle
+time.  So arrival jitter, reordering within the hold-back and late ticks change nothing, and
+lost frames give dt = n·cycle.  Samples leave in sequence order; a slot whose partner never
+comes is dropped once a later slot of the same stream is complete.
+
+A rejected frame never changes the receiver's state: a frame that fails the range check after
+passing the counter check gives its counter back (the sender's next frame is then "one lost",
+not "repeated"), and a counter jump beyond max_delta (WRONG_SEQUENCE) is not adopted from one
+frame — a forged or stale frame would otherwise cost the genuine stream its next frames and
+shift its sequence.  The receiver resynchronises to a new counter sequence when a second frame
+continues it, at least half a cycle later (a sender that restarted its counter, or more than
+max_delta − 1 frames lost); the sequence step is then the counter difference, unless the time
+elapsed says the counter restarted, in which case it comes from the time.  A silence longer
+than RESTART_GAP_CYCLES (more than the 15-value counter can bridge) is a restart of that stream:
+the counter starts afresh, the offset is found again, and the next sample has `resync` set and
+dt = one cycle (the estimator restarts; nothing is interpolated across the silence).
 """
 from __future__ import annotations
 
+import bisect
 import math
 from collections import Counter
 from dataclasses import dataclass
@@ -29,6 +44,8 @@ from dbc import e2e
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 MAX_PENDING = 64
+MIN_PAIRS = 5               # pairs that must agree on the stream offset
+RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
 
 
 @dataclass(frozen=True)
@@ -40,6 +57,7 @@ class Sample:
     isg_torque: float         # N·m, mean applied over the interval
     fuel_injection: bool | None
     seq: int                  # ISG sequence number
+    resync: bool = False      # first sample after a (re)start: dt is one cycle by convention
 
 
 @dataclass
@@ -49,12 +67,14 @@ class _Stream:
     signals: dict
     counter: e2e.CounterCheck
     seq: int = -1
-    last_t: float | None = None
+    last_t: float | None = None        # timestamp of the last accepted frame
+    candidate: tuple | None = None     # (counter, t) of a rejected out-of-sequence frame
 
     def reset(self):
         self.counter.reset()
         self.seq = -1
         self.last_t = None
+        self.candidate = None
 
 
 class InputDecoder:
@@ -81,6 +101,7 @@ class InputDecoder:
         self._pending = {self._engine.frame_id: {}, self._isg.frame_id: {}}
         self._offset = None
         self._last_sample_seq = None
+        self._resync = False
         self.last_rx = {name: None for name in self.INPUTS}   # caller's clock at accept()
 
     # ---- validation -------------------------------------------------------------------
@@ -117,39 +138,56 @@ class InputDecoder:
         if not e2e.check_crc(stream.frame_id, data):
             self._reject("crc")
             return False
-        status = stream.counter.check(data[1] & 0x0F)
+        t = float(msg.timestamp)
+        if not math.isfinite(t):
+            self._reject("timestamp")           # (a log line without a time) cannot be aligned
+            return False
+        counter = data[1] & 0x0F
+        if stream.last_t is not None and abs(t - stream.last_t) > RESTART_GAP_CYCLES * self.cycle_s:
+            stream.counter.reset()              # a long silence: the sender (re)starts
+            stream.candidate = None
+        previous = stream.counter.last_counter
+        status = stream.counter.check(counter)
         if status is e2e.E2EStatus.INVALID:
             self._reject("counter_invalid")
             return False
         if status is e2e.E2EStatus.REPEATED:
             self._reject("counter_repeated")
             return False
+        step = None                             # sequence step; None: (re)start
+        if status is e2e.E2EStatus.WRONG_SEQUENCE:
+            stream.counter.last_counter = previous          # not adopted from one frame
+            cand, stream.candidate = stream.candidate, (counter, t)
+            if cand is None or (counter - cand[0]) % e2e.COUNTER_MODULO != 1 or t - cand[1] < 0.5 * self.cycle_s:
+                self._reject("counter_sequence")
+                return False
+            stream.counter.last_counter = counter           # a second frame continues it: follow
+            step = self._resync_step(stream, counter, previous, t)
+        elif status is e2e.E2EStatus.OK_SOME_LOST:
+            step = 1 + stream.counter.last_lost
+        elif status is e2e.E2EStatus.OK:
+            step = 1
         try:
             values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
         except Exception:
+            stream.counter.last_counter = previous
             self._reject("decode")
             return False
         for name, value in values.items():
             lo, hi = stream.signals.get(name, (None, None))
             if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+                stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
                 self._reject("range")
                 return False
-        t = float(msg.timestamp)
-        if status is e2e.E2EStatus.WRONG_SEQUENCE or status is e2e.E2EStatus.INITIAL or stream.seq < 0:
-            # (re)synchronise: sequence from the time since the last frame of this stream
+        stream.candidate = None
+        if step is None or stream.seq < 0:
+            # (re)start of this stream: sequence continued from the time since its last frame
             if stream.seq < 0 or stream.last_t is None:
-                self._restart(stream)
                 stream.seq = 0
             else:
-                jump = max(1, round((t - stream.last_t) / self.cycle_s))
-                stream.seq += jump
-                self._offset = None
-            if status is e2e.E2EStatus.WRONG_SEQUENCE:
-                self._reject("counter_sequence")
-                stream.last_t = t
-                return False
+                stream.seq += max(1, round((t - stream.last_t) / self.cycle_s))
+            self._restart(stream)
         else:
-            step = 1 + stream.counter.last_lost if status is e2e.E2EStatus.OK_SOME_LOST else 1
             self.lost_frames += step - 1
             stream.seq += step
         stream.last_t = t
@@ -161,21 +199,51 @@ class InputDecoder:
             del pending[min(pending)]
         return True
 
+    def _resync_step(self, stream: _Stream, counter: int, previous: int | None, t: float) -> int | None:
+        """Sequence step when following a new counter sequence; None: unknown (restart)."""
+        if previous is None or stream.last_t is None:
+            return None
+        elapsed = (t - stream.last_t) / self.cycle_s
+        delta = (counter - previous) % e2e.COUNTER_MODULO
+        by_counter = delta + e2e.COUNTER_MODULO * round((elapsed - delta) / e2e.COUNTER_MODULO)
+        if by_counter >= 1 and abs(by_counter - elapsed) <= 1.0:
+            self.counts["resync"] += 1
+            return by_counter               # frames were lost: the counter says how many
+        self.counts["counter_restart"] += 1
+        return None                         # the sender restarted its counter
+
     def _restart(self, stream: _Stream) -> None:
         self._offset = None
         self._pending[stream.frame_id].clear()
         self._last_sample_seq = None
+        self._resync = True
 
     # ---- alignment --------------------------------------------------------------------
     def _find_offset(self):
+        """Stream offset (ISG seq − engine seq) agreed by at least MIN_PAIRS pairs, or None."""
         eng, isg = self._pending[self._engine.frame_id], self._pending[self._isg.frame_id]
-        half = 0.5 * self.cycle_s
-        for s_i in sorted(isg):
-            t_i = isg[s_i][0]
-            best = min(eng.items(), key=lambda kv: abs(kv[1][0] - t_i), default=None)
-            if best is not None and abs(best[1][0] - t_i) < half:
-                return s_i - best[0]
-        return None
+        if not eng or not isg:
+            return None
+        e_seqs = sorted(eng)
+        e_times = [eng[s][0] for s in e_seqs]
+        votes = set()
+        for s_i, (t_i, _) in isg.items():
+            k = bisect.bisect_left(e_times, t_i)
+            for j in (k - 1, k):
+                if 0 <= j < len(e_seqs) and abs(e_times[j] - t_i) < self.cycle_s:
+                    votes.add(s_i - e_seqs[j])
+        best = None
+        for off in votes:
+            gaps = sorted(abs(t_i - eng[s_i - off][0]) for s_i, (t_i, _) in isg.items() if s_i - off in eng)
+            if len(gaps) < min(MIN_PAIRS, len(isg), len(eng)) or len(gaps) < 1:
+                continue
+            median = gaps[len(gaps) // 2]
+            if median < 0.5 * self.cycle_s and (best is None or median < best[0]):
+                best = (median, off)
+        if best is None:
+            return None
+        waiting = min(len(isg), len(eng)) < MIN_PAIRS and max(len(isg), len(eng)) < MAX_PENDING // 2
+        return None if waiting else best[1]
 
     def pop_samples(self) -> list[Sample]:
         """Complete samples in sequence order (call after each batch of accepts)."""
@@ -206,7 +274,8 @@ class InputDecoder:
                               engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM,
                               isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM,
                               isg_torque=float(v_i["IsgTorque"]),
-                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i))
+                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i, resync=self._resync))
+            self._resync = False
         return out
 
     def timed_out(self, now: float, cycles: float = 3.0) -> list[str]:

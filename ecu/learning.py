@@ -177,7 +177,8 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
     dm_e = (m_e[2:] - m_e[1:-1]) / ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
     u_bar = 0.5 * (u[1:-1] + u[2:])
-    # y = −(i·J_ISG·ω̇_ISG − i·T_ISG) = J_ICE·ω̇_ICE − T_ICE
+    # y = −(i·J_ISG·ω̇_ISG − i·T_ISG) = J_ICE·ω̇_ICE − T_ICE.  (Making ω̇_ICE the dependent
+    # variable instead was tried: J_ICE 1.7 % off without noise instead of 0.3 %, no gain with it.)
     y = -(i * inertia_isg * dm_i - i * u_bar)
     phi = kernel_average(a_e)
     w_bar = 0.5 * (m_e[1:-1] + m_e[2:])

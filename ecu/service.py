@@ -73,6 +73,10 @@ class EcuService:
         self.timed_out: set[str] = set()
         self.stop_requested = False
         self.tick_cost_s: list[float] = []
+        # run() sets this to the clock of the bus's receive timestamps (time.time for python-can's
+        # live interfaces): a frame then counts as received when it arrived, not when the tick
+        # drained it, so an input timeout is flagged at the first tick after 3 silent cycles
+        self.rx_clock = None
 
     def _warm_analysis(self) -> None:
         """Run the post-start analysis once on a dummy window (first-call costs off the tick)."""
@@ -152,6 +156,7 @@ class EcuService:
     # ---- the tick ----------------------------------------------------------------------
     def tick(self, now: float) -> None:
         decoder = self.decoder
+        wall = self.rx_clock() if self.rx_clock is not None else None
         for _ in range(MAX_FRAMES_PER_TICK):
             try:
                 msg = self.bus.recv(timeout=0)
@@ -161,13 +166,21 @@ class EcuService:
                 continue
             if msg is None:
                 break
-            decoder.accept(msg, now)
+            received = now
+            if wall is not None:     # how long ago it arrived (0 … one tick; else unknown: 0)
+                age = wall - msg.timestamp
+                received = now - (age if 0.0 < age <= self.tick_s else 0.0)
+            decoder.accept(msg, received)
         for sample in decoder.pop_samples():
+            if sample.resync:                   # a stream (re)started: the estimate restarts
+                self.pipeline.reset_estimator()
             for event in self.pipeline.feed(sample):
                 self._handle(event)
         late = set(decoder.timed_out(now))
         for name in sorted(late - self.timed_out):
-            self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t})
+            silent = now - decoder.last_rx[name]
+            self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t,
+                       "silent_ms": round(1e3 * silent, 3)})
             aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{name} timeout")
             if aborted is not None:
                 self._handle(aborted)
@@ -184,7 +197,8 @@ class EcuService:
             self._send_status()
         self.ticks += 1
 
-    def run(self, clock=time.monotonic, sleep=time.sleep) -> int:
+    def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time) -> int:
+        self.rx_clock = rx_clock
         deadline = clock()
         while not self.stop_requested:
             start = clock()

@@ -49,9 +49,22 @@ class Sample:
 
 @dataclass(frozen=True)
 class Disturbances:
-    speed_noise_rpm: float = 0.0       # σ of Gaussian noise on both speed readings
+    """Sensor noise and an unmeasured ISG torque (Fig. 11).
+
+    speed_noise_model "angle" (default): a tooth-timing / resolver sensor measures angles; its
+    error is a jitter of the angle at each interval edge, so the reported mean speed
+    (Δφ + e_k − e_{k−1})/T has σ = speed_noise_rpm while the angle error stays bounded.  "white":
+    independent noise on each speed reading (as the paper adds it), whose integral — the angle —
+    random-walks: ~0.007 rad after 0.5 s at 1 rpm σ and 100 Hz, as large as the damper twist
+    signal itself."""
+    speed_noise_rpm: float = 0.0       # σ of the noise on both speed readings
     isg_disturbance_nm: float = 0.0    # σ of an unmeasured ISG torque disturbance (Fig. 11a)
     seed: int = 0
+    speed_noise_model: str = "angle"   # angle | white
+
+    def __post_init__(self):
+        if self.speed_noise_model not in ("angle", "white"):
+            raise ValueError("speed_noise_model must be 'angle' or 'white'")
 
 
 def _smoothstep(x: float) -> tuple[float, float]:
@@ -173,6 +186,7 @@ def simulate(params: PlantParams, starts: int = 1, idle_s: float = 1.0, cycle_s:
     x = integ.x
     prev_angle_engine, prev_angle_isg = x[0], x[5]
     torque_sum = 0.0
+    angle_error = np.zeros(2)      # rpm-equivalent angle jitter of the last interval edge
     while True:
         if start_t0 is None and t >= rest0 - 1e-12:
             if start_id >= starts:
@@ -200,8 +214,15 @@ def simulate(params: PlantParams, starts: int = 1, idle_s: float = 1.0, cycle_s:
         isg_speed = (x[5] - prev_angle_isg) / cycle_s * RPM_PER_RAD_S
         prev_angle_engine, prev_angle_isg = x[0], x[5]
         if disturbances.speed_noise_rpm:
-            engine_speed += disturbances.speed_noise_rpm * rng.standard_normal()
-            isg_speed += disturbances.speed_noise_rpm * rng.standard_normal()
+            sigma = disturbances.speed_noise_rpm
+            if disturbances.speed_noise_model == "white":
+                engine_speed += sigma * rng.standard_normal()
+                isg_speed += sigma * rng.standard_normal()
+            else:   # angle jitter at the interval edges: e_k − e_{k−1}, σ_speed = √2·σ_e
+                e_new = sigma / math.sqrt(2.0) * rng.standard_normal(2)
+                engine_speed += e_new[0] - angle_error[0]
+                isg_speed += e_new[1] - angle_error[1]
+                angle_error = e_new
         twist = x[1] - x[2]
         phase = scenario.phase(tau) if tau is not None else "rest"
         yield Sample(

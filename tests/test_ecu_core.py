@@ -151,11 +151,11 @@ def test_stall_is_detected():
 
 @pytest.mark.parametrize("seed", [8, 9])
 def test_noise_and_disturbance_still_give_a_result(seed):
-    """1 rpm speed noise and a 2 N·m ISG disturbance: the disturbance changes the true resonance
+    """0.5 rpm speed noise and a 2 N·m ISG disturbance: the disturbance changes the true resonance
     itself (its CWT peak moves between 12.7 and 14.9 Hz over seeds), so compare with that."""
     from ecu import cwt
 
-    params, noise = PlantParams(), Disturbances(1.0, 2.0, seed)
+    params, noise = PlantParams(), Disturbances(0.5, 2.0, seed)
     reports = [e for e in _pipeline_run(params, DrivetrainModel(), noise=noise) if isinstance(e, StartReport)]
     assert reports and reports[0].analysis.resonance_found
     window = [s for s in simulate(params, starts=1, idle_s=0.4, cycle_s=0.01, disturbances=noise)

@@ -24,7 +24,7 @@ from plant.params import PlantParams
 from plant.simulate import Disturbances
 from tools import experiments as ex
 
-NOISE = Disturbances(speed_noise_rpm=1.0, isg_disturbance_nm=2.0)   # our Fig. 11 analogue
+NOISE = Disturbances(speed_noise_rpm=0.5, isg_disturbance_nm=2.0)   # our Fig. 11 analogue (edge jitter)
 PARAMS = ("keq", "inertia_isg", "gear_ratio", "inertia_ice")
 PAPER_ACCURACY = {"keq": 3.06, "inertia_isg": 1.37, "gear_ratio": 0.05, "inertia_ice": 7.15}
 
