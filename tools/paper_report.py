@@ -119,7 +119,7 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
         L.append(f"| {label} (peak {o['peak_nm']:.0f} N·m) | {o['eskf']:.2f} | {o['eskf_paper']:.2f} | {o['luenberger']:.2f} |")
     L += ["", "Paper: ESKF 2.08 / 2.28 N·m, LMI observer 7.3 / 10.16 N·m.  The baseline stands in for the "
           "paper's H2-optimal LMI observer (no SDP solver among our dependencies); both are fixed-gain "
-          "observers without the extended state.",
+          "observers without the extended state.", fig("fig10", "estimate and scalogram"),
           "", "## 5. Figs. 13/14, Table 3 — learning with all four parameters 20 % off", ""]
     lr = default["learning"]
     L += ["| | Keq | J_ISG | i | J_ICE |", "|---|---|---|---|---|",
@@ -147,6 +147,7 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
         L.append(f"| {rate} | {_f(ours, 3)} | {_f(paper, 3)} | [{_f(pband[0], 3)}, {_f(pband[1], 3)}] | {_f(true, 3)} |")
     L += ["", "The paper's rule returns the midpoint of two grid bins: every tone between ≈14.36 and "
           "15.04 Hz reads 14.698 Hz at 50 Hz / VPO 15; ours refines the peak between bins.",
+          fig("fig16", "VPO and sample-rate sweeps"),
           "", "## 7. Beyond the paper — drivetrain sweep and noise seeds", "",
           "| run | resonance vs true peak % (mean / max) | natural freq vs eigen % | ζ vs eigen % | RMSE % of peak | Keq % | J_ISG % | i % | J_ICE % |",
           "|---|---|---|---|---|---|---|---|---|"]

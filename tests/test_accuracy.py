@@ -1,0 +1,69 @@
+"""A small subset of the accuracy report (tools.paper), so an accuracy regression fails CI.
+
+Default drivetrain, 100 Hz.  Limits are the report's targets with margins; the measured values
+(reports/paper.md, this machine) are in the comments.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from plant.params import PlantParams
+from plant.simulate import Disturbances
+from tools import experiments as ex
+from tools.paper import NOISE
+
+PARAMS = PlantParams()
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return ex.run_starts(PARAMS, starts=1)[0]
+
+
+def test_clean_start_meets_the_targets(clean):
+    e = ex.errors(clean, PARAMS)
+    assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.00 (target 0.5 mean / 1 max)
+    assert abs(e["natural_vs_eigen"]) < 0.5                   # measured 0.06 (paper 1.1)
+    assert e["rmse_pct_of_peak"] < 1.3                        # measured 0.91 (target 1.0; paper 2.08 N·m)
+    assert abs(e["keq"]) < 1.5                                # measured 0.34 (paper 3.06)
+    assert abs(e["inertia_isg"]) < 1.5                        # measured 0.59 (paper 1.37)
+    assert abs(e["gear_ratio"]) < 0.02                        # measured 0.001 (paper 0.05)
+    assert abs(e["inertia_ice"]) < 2.0                        # measured 0.28 (paper 7.15)
+
+
+def test_noisy_starts_over_seeds():
+    rows = [ex.errors(ex.run_starts(PARAMS, starts=1, disturbances=replace(NOISE, seed=s))[0], PARAMS)
+            for s in range(3)]
+    mean = lambda k: float(np.nanmean([abs(r[k]) for r in rows]))
+    assert all(r["accepted"] for r in rows)
+    assert mean("resonance_vs_true_torque") < 1.5
+    assert mean("natural_vs_eigen") < 2.0
+    assert mean("rmse_pct_of_peak") < 2.5                     # target 1.5 (not met: see the report)
+    assert mean("gear_ratio") < 0.05
+    assert mean("keq") < 4.0 and mean("inertia_isg") < 4.0 and mean("inertia_ice") < 8.0
+
+
+def test_learning_from_20_percent_off_recovers_the_rmse():
+    model = ex.observer_model(PARAMS)
+    learned = ex.run_starts(PARAMS, model=model.scaled(1.2, 1.2, 1.2, 1.2), starts=2)
+    reference = ex.run_starts(PARAMS, model=model, starts=2, learn=False)
+    assert learned[0].report.analysis.learning.accepted
+    assert learned[1].rmse < 1.25 * reference[1].rmse         # measured +7.7 % (target 5 %)
+    assert learned[1].rmse < 0.05 * learned[1].peak
+
+
+def test_observers_ranked_as_in_the_paper():
+    o = ex.observer_rmse(PARAMS, ex.observer_model(PARAMS))
+    assert o["eskf"] < 0.4 * o["luenberger"]                  # measured 2.6 vs 21.6 N·m
+    assert o["eskf"] < 0.4 * o["eskf_paper"]                  # Euler + point speeds + linear chain: 23.5
+
+
+def test_paper_midpoint_rule_reproduces_14_698_hz():
+    r50 = ex.run_starts(PARAMS, cycle_s=0.02)[0]
+    res = r50.report.analysis.resonance
+    assert res.paper_frequency_hz == pytest.approx(14.698, abs=0.001)
+    assert math.isfinite(res.frequency_hz)
