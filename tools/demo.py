@@ -106,7 +106,10 @@ def evaluate(report: dict, frames: dict, describe: dict) -> dict:
 
 
 def print_table(start: dict) -> None:
-    sent, truth = start["sent"], start["truth"]
+    sent, truth = dict(start["sent"]), start["truth"]
+    for name in ("NaturalFrequency", "DampingRatio"):    # 0 on the bus = not available (DBC comment)
+        if sent.get(name) == 0:
+            sent[name] = None
     rows = [
         ("resonance frequency", "Hz", sent.get("ResonanceFrequency"), truth.get("resonance_frequency_hz")),
         ("resonance amplitude", "N·m", sent.get("ResonanceAmplitude"), truth.get("resonance_amplitude_nm")),
