@@ -21,15 +21,17 @@ from .model import DrivetrainModel
 class AnalysisConfig:
     voices_per_octave: int = 15
     f_min_hz: float = 5.0
-    f_max_hz: float = 40.0            # also capped at 0.74 × Nyquist (CWT accuracy limit)
+    f_max_hz: float = 30.0            # drivetrain modes lie in 5…25 Hz; capped at 0.74 × Nyquist too
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
     stage2_margin: float = 1.3         # ISG rows need |T̂| > margin·K1·θd (damper stage 2)
     skip_after_take_up_s: float = 0.0
+    stage1_min_nm: float = 40.0        # stage-1 rows: teeth loaded (clear of the lash) …
     fit_damping: bool = False
     prefilter_passes: int = 0          # binomial low-pass passes on the regression (learning.prefilter)  # ISG rows start this long after the first stage-2 sample
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
-    max_fn_vs_peak: float = 0.15       # |f_n − f_peak|/f_peak above this: inconsistent, reject
+    max_fn_vs_peak: float = 0.4        # |f_n − f_peak|/f_peak above this: inconsistent, reject
+                                       # (transient peaks sit up to 25 % off f_n: 9.75 Hz mode, 7.3 Hz peak)
     detrend: str = "highpass"          # quasi-static torque out before the CWT (see ecu.cwt)
     excitation_order: float | None = None   # search only near this engine order (None: global max)
     main_order: float = 2.0            # the engine's main excitation order (4-cyl, 4-stroke)
@@ -88,37 +90,44 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     fired, filled = _block_any(window.fired, d), _block_any(window.filled, d)
     unfired = ~fired & ~filled
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
-    # Rows in damper stage 2 on the driving flank, chosen from the shaft torque the ISG side
-    # implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
-    # its (possibly 20 % wrong) model.  Pass 1 uses the nominal J_ISG, i; pass 2 re-selects
-    # with the pass-1 estimates.
+    # Rows on the driving flank in either damper stage, chosen from the shaft torque the ISG
+    # side implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
+    # its (possibly 20 % wrong) model — with a margin around the stage boundary K1·θd.  Stage-1
+    # rows are weighted with ρ = Keq₁/Keq₂ from the damper design (fit_isg_side), so a crank that
+    # stays in stage 1 (a stiff damper) or straddles both still identifies the stage-2 Keq.
+    # Pass 1 uses the nominal J_ISG, i, Keq; later passes the estimates, until the rows settle.
     dm_i = np.gradient(m_i, ts)
-    j_isg, ratio = model.inertia_isg, model.gear_ratio
+    j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
     th = std = cond = None
     previous = None
     for _ in range(6):
         shaft = ratio * (j_isg * dm_i - u)
         sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking
-        stage2 = unfired & (sign * shaft > config.stage2_margin * t_b)
-        first = np.flatnonzero(stage2)
-        if first.size and config.skip_after_take_up_s > 0:
-            # the take-up of the lash ends in tooth impacts and rattle: skip it
-            stage2[:first[0] + round(config.skip_after_take_up_s / ts)] = False
-        rows_isg = _rows(stage2)
+        load = sign * shaft
+        stage2 = unfired & (load > config.stage2_margin * t_b)
+        stage1 = unfired & (load > config.stage1_min_nm) & (load < t_b / config.stage2_margin)
+        k1, k2 = model.damper_stiffness_stage1, model.damper_stiffness_stage2
+        rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
+        r2, r1 = _rows(stage2), _rows(stage1)
+        rows_isg = r1 | r2
+        weight = np.where(r1, rho, 1.0)
         if previous is not None and np.array_equal(rows_isg, previous):
             break
         previous = rows_isg
         if rows_isg.sum() < bounds.min_rows:
-            return LearningResult(False, f"too few samples in damper stage 2 while cranking ({int(rows_isg.sum())})")
-        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg, damping=config.fit_damping)
+            return LearningResult(False, f"too few loaded samples while cranking "
+                                         f"(stage 2: {int(r2.sum())}, stage 1: {int(r1.sum())})")
+        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg, damping=config.fit_damping,
+                                              stiffness_weight=weight)
         j_isg, alpha, beta = th[0], th[1], th[2]
         if not (alpha > 0 and beta > 0 and j_isg > 0):
             return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
                                   % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
-        ratio = alpha / beta
+        ratio, keq_est = alpha / beta, alpha * alpha / beta
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:
-        gamma = fit_chain_damping(ts, m_e, m_i, u, th, rows_isg) / (alpha / beta)
+        gamma = fit_chain_damping(ts, m_e, m_i, u, th, r2 if r2.sum() >= bounds.min_rows else rows_isg) \
+            / (alpha / beta)
         delta = gamma / (alpha / beta)
     ratio, keq = alpha / beta, alpha * alpha / beta
     # unfired rows; the compression harmonics are functions of the (known) crank angle, so they

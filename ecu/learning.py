@@ -112,7 +112,8 @@ def _sinc2(x):
     return out
 
 
-def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False):
+def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
+                 stiffness_weight=None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
@@ -130,10 +131,15 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
     # One intercept per contiguous block of rows: between blocks the teeth may have crossed the
     # backlash gap (the chain's offset then changes by 2·θg·Keq ≈ 55 N·m).
-    cols = [u_bar, kernel_average(a_e), -kernel_average(a_i)]
+    # stiffness_weight[k] (default 1): rows where the chain runs on a segment of slope ρ·Keq
+    # (damper stage 1: ρ = Keq₁/Keq₂ from the damper design) carry ρ on the angle regressors, so
+    # both stages identify one Keq (stage 2); each stage's blocks get their own intercepts.
+    w = np.ones_like(u_bar) if stiffness_weight is None else np.asarray(stiffness_weight, float)
+    cols = [u_bar, w * kernel_average(a_e), -w * kernel_average(a_i)]
     if damping:
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
-    blocks = block_indicators(sel)
+    blocks = np.column_stack([block_indicators(sel & (w == v)) for v in np.unique(w[sel])]) \
+        if sel.any() else block_indicators(sel)
     x = np.column_stack(cols + [blocks])
     g, cov, cond = _lstsq(x[sel], dm_i[sel])
     j = 1.0 / g[0]

@@ -1,0 +1,369 @@
+"""Find the engine starts in CAN logs and run the live ECU's estimator on each of them.
+
+    python -m tools.analyze LOG [LOG ...] [--dbc PATH] [--map ROLE=MESSAGE.SIGNAL ...]
+                            [--unit ROLE=UNIT ...] [--json PATH] [--plot PATH.png]
+                            [--params PATH] [--no-learn] [--vpo N] [--tick-ms MS] [-q] [--debug]
+
+LOG: a file (.asc .blf .log .trc .csv .db, .mf4 with asammdf, .gz variants), a directory or
+``-`` (candump text on stdin), read with tools.logs.  Each source is one recording: a fresh
+input decoder per source, a start still running at its end is aborted; the estimator (and
+what it learned) carries on into the next source, as the ECU does with its store.
+
+Roles (tools.units): engine_speed, motor_speed, motor_torque (required), fuel_injection,
+damper_torque_true (optional, the truth to validate against).  With our DBC (the default, or
+--dbc with the contract messages, and no --map/--unit other than the contract signals) the log
+is replayed into ecu.service.EcuService itself (InputDecoder + EcuPipeline) on the log's clock:
+ticks every --tick-ms, each draining the frames stamped up to it, so samples, input timeouts
+and results are those of the live ECU for the same frames.
+
+Another DBC needs --map for the required roles; units come from its unit strings unless
+--unit ROLE=UNIT overrides them.  Alignment, without look-ahead: the sample clock is the
+motor_torque message; each of its frames is one sample and takes, for every other role, the
+latest value whose timestamp is <= the sample's.  dt = the median period of the clock message
+(rounded to 1 µs); a gap of n periods gives dt = n·period.  A clock gap, or a role whose latest
+value is older than 3 periods of its message, is an input timeout as in the ECU (a running start
+is aborted, the estimate restarts; stale samples are not fed).
+
+Frame hygiene: error, remote and CAN FD frames, wrong DLC, unknown IDs, E2E failures (our DBC),
+values outside the DBC range are counted and reported, never decoded as data.
+Exit status: 0 results written; 1 no complete start (the reason is printed); 2 bad input.
+Errors: one ``error:`` line on stderr (a traceback only with --debug).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+from collections import Counter, deque
+from pathlib import Path
+
+import numpy as np
+
+from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
+from tools.units import INPUTS, REQUIRED, Extract, UsageError, parse_pairs, resolve_roles
+
+TIMEOUT_CYCLES = 3.0
+
+
+def _period(ts) -> float | None:
+    d = np.diff(np.unique(ts))
+    return round(float(np.median(d)), 6) if d.size else None
+
+
+class _ReplayBus(deque):
+    """The bus of an EcuService replaying a log: recv() hands out the frames of the tick."""
+
+    def recv(self, timeout=None):
+        return self.popleft() if self else None
+
+    def send(self, msg, timeout=None):
+        pass
+
+
+def _messages(chunk):
+    import can
+    from tools.logs import KIND_ERROR, KIND_FD, KIND_REMOTE
+    ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
+    for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
+        if math.isfinite(ts[i]):
+            yield can.Message(timestamp=ts[i], arbitration_id=ids[i], is_extended_id=ext[i],
+                              is_error_frame=kind == KIND_ERROR, is_remote_frame=kind == KIND_REMOTE,
+                              is_fd=kind == KIND_FD, dlc=dlc, data=chunk.payload(i), check=False)
+
+
+class Analyzer:
+    """Runs the ECU pipeline over the frames of one source after the other."""
+
+    def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02):
+        self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
+        self.extract = Extract(db, roles, strict=contract)
+        self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
+        self.frames, self.ever_rx = Counter(), set()     # ever_rx: input messages the ECU accepted
+
+    def run(self, source: str, chunks, progress=lambda n: None) -> None:
+        self.source, first = source, len(self.pipe.reports)
+        if self.contract:
+            self._service(chunks, progress)
+        else:
+            for chunk in chunks:
+                self.extract.feed(chunk)
+                progress(len(chunk))
+        cols = {name: self.extract.take(name) for name in self.extract.msgs}
+        if not self.contract:
+            self._mapped(cols)
+        elif (period := _period(cols[self.roles["motor_torque"].message.name][0])) and \
+                abs(period / self.pipe.cycle_s - 1) > 0.25:
+            self.warnings.append(f"{source}: the input frames come every {1e3 * period:g} ms, the DBC's cycle "
+                                 f"time is {1e3 * self.pipe.cycle_s:g} ms: the ECU takes dt from the DBC, so its "
+                                 f"results do not hold for this log (--unit ROLE=UNIT analyses it with the "
+                                 f"measured period)")
+        self._aborted(self.pipe.abort(self.pipe.last_t or 0.0, "the log ended during the start"))
+        truth = self.roles.get("damper_torque_true")
+        ts, vals = cols[truth.message.name] if truth else (None, {})
+        for report in self.pipe.reports[first:]:
+            window = self.pipe.windows[report.start_id]
+            true = aligned_truth(window, ts, vals[truth.name]) if truth else None
+            t = truth_of(window, true, self.pipe.analysis_config) if truth else None
+            self.starts.append((report, source, t, true))
+
+    def _emit(self, event: dict) -> None:
+        if event["event"] in ("start_aborted", "fault"):
+            (self.aborted if event["event"] == "start_aborted" else self.faults).append(
+                {k: v for k, v in event.items() if k != "event"} | {"source": self.source})
+
+    def _aborted(self, ev) -> None:
+        if ev is not None:
+            self._emit({"event": "start_aborted", "start_id": ev.start_id, "t": ev.t, "reason": ev.reason})
+
+    # ---- our DBC: ecu.service itself, ticking on the log's clock --------------------
+    def _service(self, chunks, progress) -> None:
+        from ecu.service import EcuService
+        bus = _ReplayBus()
+        svc = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
+        t0, k, idle = None, 0, 0
+        tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it
+        for chunk in chunks:
+            self.extract.feed(chunk)
+            for msg in _messages(chunk):
+                t0 = msg.timestamp if t0 is None else t0
+                while msg.timestamp > tick(k):
+                    idle = 0 if bus else idle + 1
+                    svc.tick(tick(k))
+                    k += 1
+                    if idle >= 4:                # a quiet bus: the timeout state has settled
+                        k = max(k, math.floor((msg.timestamp - t0) / self.tick_s - 0.5))
+                bus.append(msg)
+            progress(len(chunk))
+        if t0 is not None:
+            svc.tick(tick(k))
+        self.ever_rx |= {name for name, t in svc.decoder.last_rx.items() if t is not None}
+        summary = svc.decoder.summary()
+        self.frames.update({f"rejected:{r}": n for r, n in summary.pop("rejected").items()})
+        self.frames.update({k: v for k, v in summary.items() if k not in ("read", "rejected_total")})
+
+    # ---- another DBC: aligned on the motor_torque message ----------------------------
+    def _mapped(self, cols) -> None:
+        from ecu.frames import Sample
+        roles, pipe = self.roles, self.pipe
+        clock = roles["motor_torque"].message.name
+        cycle = _period(cols[clock][0])
+        if not cycle:
+            return
+        pipe.cycle_s = cycle
+        pipe.eskf.warm(cycle)
+        t_c, v_c = cols[clock]
+        need = [v_c[r] for r in REQUIRED if roles[r].message.name == clock]
+        t = t_c[np.all(np.isfinite(need), axis=0)]
+        series = {}
+        for r in (x for x in INPUTS if x in roles):
+            ts, vals = cols[roles[r].message.name]
+            good = np.isfinite(vals[r])
+            ts_r, v_r = ts[good], vals[r][good]
+            idx = np.searchsorted(ts_r, t, "right") - 1
+            j = np.clip(idx, 0, max(ts_r.size - 1, 0))
+            age = np.where(idx >= 0, t - ts_r[j], np.inf) if ts_r.size else np.full(t.size, np.inf)
+            period = _period(ts) or cycle
+            limit = TIMEOUT_CYCLES * period + 1e-9
+            if period > 1.5 * cycle and f"{r} " not in " ".join(self.warnings):
+                self.warnings.append(f"{r} ({roles[r].message.name}, {1e3 * period:g} ms) is slower than the "
+                                     f"sample clock ({clock}, {1e3 * cycle:g} ms): its value is held between "
+                                     f"frames; the learned parameters suffer")
+            series[r] = ((v_r[j] if ts_r.size else age).tolist(), (age > limit).tolist(), roles[r].message.name)
+        prev, timed_out, restart = None, set(), True
+        for k, tk in enumerate(t.tolist()):
+            stale = {name for _, late, name in series.values() if late[k]}
+            late = stale | ({clock} if prev is not None and tk - prev > TIMEOUT_CYCLES * cycle + 1e-9 else set())
+            for name in sorted(late - timed_out):
+                self._aborted(pipe.abort(pipe.last_t or 0.0, f"{name} timeout"))
+            if late:
+                pipe.reset_estimator()
+                restart = True
+            n = 1 if restart or prev is None else max(1, round((tk - prev) / cycle))
+            prev, timed_out = tk, stale
+            if stale:
+                continue
+            restart = False
+            v = {r: s[0][k] for r, s in series.items()}
+            fuel = bool(v["fuel_injection"]) if "fuel_injection" in v else None
+            for ev in pipe.feed(Sample(tk, n * cycle, v["engine_speed"], v["motor_speed"], v["motor_torque"],
+                                       fuel, k)):
+                if type(ev).__name__ == "StartAborted":
+                    self._aborted(ev)
+
+    # ---- results ---------------------------------------------------------------------
+    def why_no_start(self, counts) -> str:
+        """One line: why the log gave no complete start."""
+        p, c = self.pipe, self.pipe.start_config
+        if not counts["read"]:
+            return "no CAN frames in the input"
+        if not counts["data"]:
+            return "no classic data frames in the input (only error, remote or CAN FD frames)"
+        missing = [f"{r} ({self.roles[r].ref}, ID 0x{self.roles[r].message.frame_id:X})" for r in INPUTS
+                   if r in self.roles and not self.extract.seen[self.roles[r].message.name]]
+        if missing:
+            return "no frame in the log for " + ", ".join(missing)
+        if not p.samples:
+            rejected = self.frame_counts(counts)["rejected_by_reason"]
+            rejected = ", ".join(f"{k} {v}" for k, v in rejected.items()) or "none"
+            ok = (lambda n: n in self.ever_rx) if self.contract else (lambda n: self.extract.good[n] > 0)
+            never = sorted(n for n, (_, _, rs) in self.extract.msgs.items()
+                           if not ok(n) and {r.name for r in rs} & set(INPUTS))
+            return ("no usable input sample: " + (f"no {' or '.join(never)} frame passed the checks" if never
+                    else "the input streams never lined up in time") + f" (rejected frames: {rejected})")
+        if self.aborted:
+            return "; ".join(f"start {a['start_id']} aborted at t = {a['t']:.3f} s: {a['reason']}"
+                             for a in self.aborted)
+        if p.rpm[1] <= c.crank_speed_rpm:
+            return f"the engine never started: engine speed stayed at or below {p.rpm[1]:.0f} rpm"
+        if not p.armed:
+            return (f"the engine was never at rest (below {c.rest_speed_rpm:g} rpm for "
+                    f"{c.rest_hold_s:g} s; speed {p.rpm[0]:.0f} … {p.rpm[1]:.0f} rpm)")
+        return (f"the ISG torque never exceeded {c.crank_torque_nm:g} N·m while the engine "
+                f"turned from rest (max |torque| {p.torque:.1f} N·m, speed up to {p.rpm[1]:.0f} rpm)")
+
+    def frame_counts(self, counts) -> dict:
+        """The frame statistics of the JSON: the log's, then the ECU decoder's or Extract's."""
+        ex = self.extract.stats
+        f = self.frames if self.contract else Counter(
+            {"accepted": ex["decoded"], "ignored": ex["ignored"], "rejected:unknown_id": ex["unknown_id"],
+             **{f"rejected:{k}": ex[k] for k in ("dlc", "decode", "range") if ex[k]}})
+        apart = ("error_frame", "remote_frame", "fd_frame", "unknown_id")     # counted on their own
+        by_reason = {k[9:]: v for k, v in f.items() if k.startswith("rejected:") and k[9:] not in apart}
+        return {**counts, "decoded": f["accepted"], "rejected": sum(by_reason.values()),
+                "rejected_by_reason": by_reason, "unknown_id": f["rejected:unknown_id"], "ignored": f["ignored"],
+                "samples": self.pipe.samples, "no_timestamp": ex["no_timestamp"],
+                **({k: f[k] for k in ("unpaired", "lost_frames")} if self.contract else {})}
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def parse_args(argv):
+    p = _Parser(prog="python -m tools.analyze", description=__doc__.split("\n")[0])
+    p.add_argument("logs", nargs="+", metavar="LOG", help="log file, directory or - (candump on stdin)")
+    p.add_argument("--dbc", metavar="PATH", help="database (.dbc .kcd .arxml .sym; default: ours)")
+    p.add_argument("--map", action="append", metavar="ROLE=MESSAGE.SIGNAL",
+                   help="signal of a role: engine_speed, motor_speed, motor_torque, fuel_injection, "
+                        "damper_torque_true (repeat)")
+    p.add_argument("--unit", action="append", metavar="ROLE=UNIT", help="unit of a role's signal (repeat)")
+    p.add_argument("--json", metavar="PATH", help="write the results as JSON")
+    p.add_argument("--plot", metavar="PATH.png", help="one figure per start (-startN added when several)")
+    p.add_argument("--params", metavar="PATH", help="nominal observer model (JSON/TOML), as python -m ecu")
+    p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters, as python -m ecu")
+    p.add_argument("--vpo", type=int, default=15, help="CWT voices per octave (default 15)")
+    p.add_argument("--tick-ms", type=float, default=20.0, help="ECU tick replayed with our DBC (default 20)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    return p.parse_args(argv)
+
+
+def load_db(path):
+    import dbc
+    if path is None:
+        return dbc.load()
+    from tools.decode import UsageError as DecodeError, load_database
+    try:
+        return load_database(path)
+    except DecodeError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def make_pipeline(args) -> Recorder:
+    from ecu.analysis import AnalysisConfig
+    from ecu.model import DrivetrainModel, ModelError, load_model
+    try:
+        model = load_model(args.params) if args.params else DrivetrainModel()
+    except ModelError as exc:
+        raise UsageError(str(exc)) from None
+    if args.vpo < 1 or not 1.0 <= args.tick_ms <= 1000.0:
+        raise UsageError("--vpo must be >= 1 and --tick-ms between 1 and 1000")
+    return Recorder(model=model, learn=not args.no_learn,
+                    analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
+
+
+def _plain(o):
+    """JSON-ready: NaN/inf → null, numpy scalars → Python numbers."""
+    if isinstance(o, dict):
+        return {k: _plain(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_plain(v) for v in o]
+    o = o.item() if isinstance(o, np.generic) else o
+    return None if isinstance(o, float) and not math.isfinite(o) else o
+
+
+def run(args) -> int:
+    from tools.logs import FrameCounts, LogSource, expand_sources
+    if args.plot:
+        require_matplotlib()
+    db = load_db(args.dbc)
+    contract, roles = resolve_roles(db, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
+                                    parse_pairs(args.unit, "--unit", "UNIT"))
+    analyzer = Analyzer(db, roles, contract, make_pipeline(args), args.tick_ms / 1000.0)
+    counts, warnings = FrameCounts().as_dict(), []
+    from tqdm import tqdm
+    with tqdm(unit=" frames", unit_scale=True, file=sys.stderr, leave=False,
+              disable=args.quiet or not sys.stderr.isatty()) as bar:
+        for src in expand_sources(args.logs):
+            source = LogSource([src])
+            try:
+                analyzer.run("<stdin>" if src == "-" else str(src), source, bar.update)
+            finally:
+                counts = {k: counts[k] + v for k, v in source.counts.as_dict().items()}
+                warnings += source.warnings
+    warnings += analyzer.warnings
+    for w in warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if counts["data"] and analyzer.extract.stats["no_timestamp"] == counts["data"]:
+        raise UsageError("the log has no timestamps (candump without -t/-L?): cannot analyse")
+    starts = [{**r.to_dict(), "source": src, **({"truth": t} if t else {})} for r, src, t, _ in analyzer.starts]
+    frames = analyzer.frame_counts(counts)
+    if args.json:
+        result = {"starts": starts, "aborted": analyzer.aborted, "frames": frames, "faults": analyzer.faults,
+                  "inputs": {"mode": "contract" if contract else "mapped", "cycle_s": analyzer.pipe.cycle_s,
+                             "roles": {r: role.ref for r, role in roles.items()}}, "warnings": warnings}
+        try:
+            Path(args.json).write_text(json.dumps(_plain(result), indent=1, allow_nan=False), encoding="utf-8")
+        except OSError as exc:
+            raise UsageError(f"{args.json}: cannot write: {exc.strerror or exc}") from None
+    if args.plot and starts:
+        try:
+            for path in plot_starts(args.plot, analyzer.starts, analyzer.pipe):
+                print(f"plot: {path}", file=sys.stderr)
+        except OSError as exc:
+            raise UsageError(f"{args.plot}: cannot write: {exc.strerror or exc}") from None
+    print_table(starts, analyzer.aborted)
+    print("frames: " + " ".join(f"{k}={v}" for k, v in frames.items() if not isinstance(v, dict)), file=sys.stderr)
+    if not starts:
+        print(f"error: no complete engine start: {analyzer.why_no_start(counts)}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv=None) -> int:
+    from tools.logs import LogError
+    args = parse_args(argv)
+    try:
+        return run(args)
+    except (LogError, UsageError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - one line, never a traceback without --debug
+        if args.debug:
+            raise
+        print(f"error: unexpected {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,173 @@
+"""Per-start views of tools.analyze: the windows, the table, the truth comparison, the figures.
+
+A start window is the array of rows EcuPipeline records (kept by ``Recorder``): columns
+t, dt, ω_ICE, ω_ISG (rad/s), T_ISG, T̂_damper (N·m), fired, filled, valid.
+matplotlib is imported only here, lazily, with the Agg backend.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ecu import cwt
+from ecu.pipeline import EcuPipeline
+
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+
+
+class Recorder(EcuPipeline):
+    """EcuPipeline that also keeps each analysed start window and what the inputs did."""
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.windows, self.samples, self.armed, self.rpm, self.torque = {}, 0, False, [math.inf, -math.inf], 0.0
+
+    def feed(self, sample):
+        events = super().feed(sample)
+        rpm = sample.engine_speed * 60 / (2 * math.pi)
+        self.samples += 1
+        self.rpm = [min(self.rpm[0], rpm), max(self.rpm[1], rpm)]
+        self.torque = max(self.torque, abs(sample.isg_torque))
+        self.armed |= self.detector.phase != "unarmed"
+        return events
+
+    def _finish(self, t_end, cycle):
+        rows = self._window                  # (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid)
+        report = super()._finish(t_end, cycle)
+        self.windows[report.start_id] = np.array(rows, dtype=float)
+        return report
+
+
+def _num(v):
+    return None if v is None or not math.isfinite(v) else float(v)
+
+
+def _resonance(x, fs, config):
+    f_max = min(config.f_max_hz, 0.74 * fs / 2)
+    return cwt.find_resonance(x, fs, config.voices_per_octave, f_min=config.f_min_hz, f_max=f_max,
+                              detrend=config.detrend)
+
+
+def aligned_truth(rows, ts, values):
+    """True torque at each window row: the latest finite value stamped at or before the row
+    (NaN where there is none within 3 cycles)."""
+    good = np.isfinite(values)
+    ts, values = ts[good], values[good]
+    t, cycle = rows[:, 0], rows[0, 1]
+    idx = np.searchsorted(ts, t, "right") - 1
+    j = np.clip(idx, 0, max(ts.size - 1, 0))
+    if not ts.size:
+        return np.full(t.size, np.nan)
+    ok = (idx >= 0) & (t - ts[j] <= 3 * cycle + 1e-9)
+    return np.where(ok, values[j], np.nan)
+
+
+def truth_of(rows, true, config) -> dict | None:
+    """Damper-torque RMSE of the estimate against the aligned truth over the window (rows not
+    interpolated), and the true torque's resonance with the ECU's CWT settings."""
+    use = np.isfinite(true) & (rows[:, 7] == 0)
+    if not use.any():
+        return None
+    err = rows[use, 5] - true[use]
+    out = {"damper_torque_rmse_nm": float(np.sqrt(np.mean(err ** 2))),
+           "peak_damper_torque_nm": float(np.max(np.abs(true[use]))), "samples": int(use.sum())}
+    if np.isfinite(true).all():
+        res = _resonance(true, 1.0 / rows[0, 1], config)
+        out.update(resonance_frequency_hz=_num(res.frequency_hz), resonance_amplitude_nm=_num(res.amplitude),
+                   band_hz=[_num(res.band_hz[0]), _num(res.band_hz[1])], resonance_reason=res.reason)
+    return out
+
+
+def require_matplotlib():
+    from tools.units import UsageError
+    try:
+        import matplotlib
+    except ImportError:
+        raise UsageError("matplotlib is not installed: pip install matplotlib") from None
+    matplotlib.use("Agg")
+
+
+def plot_path(path: str, start_id: int, several: bool) -> Path:
+    p = Path(path)
+    return p.with_name(f"{p.stem}-start{start_id}{p.suffix}") if several else p
+
+
+def plot_starts(path: str, starts, pipeline) -> list[Path]:
+    """One PNG per (report, source, truth, true torque) in ``starts``; returns the paths."""
+    out = []
+    for report, source, _, true in starts:
+        p = plot_path(path, report.start_id, len(starts) > 1)
+        plot_start(p, report, pipeline.windows[report.start_id], pipeline.analysis_config, true, source)
+        out.append(p)
+    return out
+
+
+def plot_start(path, report, rows, config, true=None, title=""):
+    import matplotlib.pyplot as plt
+    t = rows[:, 0] - rows[0, 0]
+    fs = 1.0 / rows[0, 1]
+    res = report.analysis.resonance
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(10, 9), sharex=True,
+                                        gridspec_kw={"height_ratios": [1, 1, 1.3]})
+    fig.suptitle(f"start {report.start_id} at t = {report.t_start:.3f} s  {title}", fontsize=10)
+    ax1.plot(t, rows[:, 2] * RPM_PER_RAD_S, label="engine")
+    ax1.plot(t, rows[:, 3] * RPM_PER_RAD_S, label="ISG")
+    ax1.set_ylabel("speed (rpm)")
+    ax1.legend(loc="upper left", fontsize=8)
+    ax2.plot(t, rows[:, 5], label="damper torque (estimate)")
+    if true is not None:
+        ax2.plot(t, true, "--", label="damper torque (true)")
+    ax2.plot(t, rows[:, 4], ":", color="grey", label="ISG torque")
+    ax2.set_ylabel("torque (N·m)")
+    ax2.legend(loc="upper left", fontsize=8)
+    f_max = min(config.f_max_hz, 0.74 * fs / 2)
+    freqs, mag, coi = cwt.scalogram(rows[:, 5], fs, config.voices_per_octave, config.f_min_hz, f_max,
+                                    pad="zero", detrend=config.detrend)
+    mesh = ax3.pcolormesh(t, freqs, mag, shading="nearest", cmap="viridis")
+    fig.colorbar(mesh, cax=ax3.inset_axes([1.01, 0, 0.015, 1]), label="|W| (N·m)")
+    ax3.fill_between(t, np.minimum(coi, freqs.max()), freqs.min(), color="white", alpha=0.45, hatch="//",
+                     edgecolor="grey", label="cone of influence")
+    if math.isfinite(res.frequency_hz):
+        ax3.axhline(res.frequency_hz, color="red", lw=1, ls="--")
+        ax3.plot([res.time_s], [res.frequency_hz], "r+", ms=12,
+                 label=f"resonance {res.frequency_hz:.2f} Hz, {res.amplitude:.1f} N·m")
+    else:
+        ax3.set_title(f"no resonance: {res.reason}", fontsize=9)
+    ax3.set_yscale("log")
+    ax3.set_ylim(freqs.min(), freqs.max())
+    ticks = [f for f in (5, 7, 10, 15, 20, 30, 40, 60) if freqs.min() <= f <= freqs.max()]
+    ax3.set_yticks(ticks, [str(f) for f in ticks])
+    ax3.minorticks_off()
+    ax3.set_ylabel("frequency (Hz)")
+    ax3.set_xlabel("time in the start window (s)")
+    ax3.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _fmt(v, spec=".3f"):
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else format(v, spec)
+
+
+def print_table(starts, aborted, out=None) -> None:
+    out = out or sys.stdout
+    head = ("start", "t_start", "t_end", "res Hz", "amp N·m", "band Hz", "f_n Hz", "zeta", "Keq",
+            "i", "J_ISG", "J_ICE", "params")
+    rows = []
+    for d in starts:
+        lo, hi = d["band_hz"]
+        rows.append((str(d["start_id"]), _fmt(d["t_start"]), _fmt(d["t_end"]), _fmt(d["resonance_frequency_hz"]),
+                     _fmt(d["resonance_amplitude_nm"], ".1f"), f"{_fmt(lo, '.2f')}-{_fmt(hi, '.2f')}",
+                     _fmt(d["natural_frequency_hz"]), _fmt(d["damping_ratio"], ".4f"), _fmt(d["keq"], ".1f"),
+                     _fmt(d["gear_ratio"], ".4f"), _fmt(d["inertia_isg"], ".5f"), _fmt(d["inertia_ice"], ".5f"),
+                     "accepted" if d["params_accepted"] else "rejected: " + "; ".join(d["reasons"])))
+    widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
+    for r in [head] + rows if rows else []:
+        cells = (c.ljust(w) if i in (0, 12) else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+        print("  ".join(cells).rstrip(), file=out)
+    for a in aborted:
+        print(f"start {a['start_id']} aborted at t = {a['t']:.3f} s ({a['source']}): {a['reason']}", file=out)
