@@ -27,6 +27,7 @@ from cantools.database.conversion import (BaseConversion, IdentityConversion,
 from cantools.database.utils import start_bit
 
 _I64 = (-2 ** 63, 2 ** 63 - 1)
+CODE_BITS = 20
 _EXACT_FLOAT_INT = 2 ** 53
 
 
@@ -38,11 +39,15 @@ class Decoded(dict):
     * ``short``   -- payload shorter than the message length (``dlc_mismatch``).
     * ``present`` -- ``{name: mask}`` for signals that depend on a multiplexer value.
     * ``fast``    -- which path produced the values.
+    * ``codes``   -- ``{name: raw - minimum raw}`` (int64 >= 0) for integer signals of at
+      most ``CODE_BITS`` bits on the fast path: equal codes, equal values (for formatting
+      each distinct value once).
     """
 
-    def __init__(self, values, valid, short, present, fast):
+    def __init__(self, values, valid, short, present, fast, codes=None):
         super().__init__(values)
         self.valid, self.short, self.present, self.fast = valid, short, present, fast
+        self.codes = codes or {}
 
 
 class _Fallback(Exception):
@@ -206,8 +211,12 @@ class MessageDecoder:
                 with np.errstate(invalid="ignore"):
                     key = np.trunc(key).astype(np.int64)
             valid &= np.isin(key, self.mux_ids)
+        codes = {}
         for s in self.sigs:
-            values = s.scale(s.raw(windows))
+            raw = s.raw(windows)
+            if not s.is_float and s.n <= CODE_BITS:
+                codes[s.name] = raw + (1 << (s.n - 1)) if s.signed else raw
+            values = s.scale(raw)
             if s.name in self.members:
                 mask = np.isin(key, self.members[s.name]) & valid
                 big = s.int_result and max(abs(s.bounds[0]), abs(s.bounds[1])) >= _EXACT_FLOAT_INT
@@ -215,7 +224,7 @@ class MessageDecoder:
                 values[~mask] = np.nan
                 present[s.name] = mask
             out[s.name] = values
-        return Decoded(out, valid, short, present, True)
+        return Decoded(out, valid, short, present, True, codes)
 
     def _slow(self, data, short) -> Decoded:
         n = data.shape[0]

@@ -56,42 +56,285 @@ def load_database(path: str):
 
 
 # ---------------------------------------------------------------------- formatting
-def format_column(values: np.ndarray, present: np.ndarray | None = None,
-                  is_int: bool = False) -> list[str]:
-    """Cells of one column: ints as ints, floats round-trip exact, '' where not present."""
+# Cells are NUL-padded byte rows, (n, width) uint8; a table is its cell blocks and separators
+# side by side with the NULs dropped.  Floats get the text repr() gives (the shortest string
+# that round-trips), computed with numpy where that is provably the same string, by repr()
+# itself for the rest; values that repeat are formatted once.
+_POW10_U64 = [np.uint64(10 ** j) for j in range(20)]
+_REPR_MIN, _REPR_MAX = 1e-4, 1e16       # repr() writes fixed-point in [1e-4, 1e16)
+_EXACT = float(2 ** 52)                 # candidates n0-2 … n0+2 stay exact integers
+_PAIRS = np.frombuffer(b"".join(b"%02d" % i for i in range(100)), np.uint16)   # "00".."99"
+_RIGHT = np.frombuffer(b"\0\xff", np.uint16)[0]          # mask: keep a pair's right char
+
+
+def _digit_cells(mag: np.ndarray, zeros: int = 1) -> np.ndarray:
+    """Decimal digits of uint64 ``mag``, at least ``zeros`` of them (leading zeros)."""
+    top = int(mag.max()) if mag.size else 0
+    width = max(len(str(top)), zeros)
+    width += width % 2                                   # whole digit pairs
+    out = np.zeros((mag.size, width), np.uint8)
+    pairs = out.view(np.uint16)
+    q = mag
+    for j in range(width // 2):
+        q, r = np.divmod(q, _POW10_U64[2])
+        cell = _PAIRS[r]
+        # digit p is written when p < zeros or mag >= 10**p; a pair is (left 2j+1, right 2j)
+        if 2 * j + 1 >= zeros:
+            cell = np.where(mag < _POW10_U64[2 * j + 1], cell & _RIGHT, cell)
+            if 2 * j >= zeros:
+                cell = np.where(mag < _POW10_U64[2 * j], np.uint16(0), cell)
+        pairs[:, width // 2 - 1 - j] = cell
+    return out
+
+
+def _int_cells(mag: np.ndarray, neg: np.ndarray | None, zeros: int = 1) -> np.ndarray:
+    """``[-]mag`` in decimal; dense small ranges through a table of their values."""
+    mag = mag.astype(np.uint64, copy=False)
+    if mag.size > 512:
+        lo, hi = int(mag.min()), int(mag.max())
+        if hi - lo < mag.size // 4:
+            table = _int_cells(np.arange(lo, hi + 1, dtype=np.uint64), None, zeros)
+            cells = _rows(table, (mag - np.uint64(lo)).astype(np.intp))
+            return cells if neg is None else _signed(cells, neg)
+    cells = _digit_cells(mag, zeros)
+    return cells if neg is None else _signed(cells, neg)
+
+
+def _rows(table: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """table[index] for a contiguous 2-D table (np.take is several times faster at this;
+    not for strided views, which it copies whole first)."""
+    return np.take(table, index, axis=0)
+
+
+def _merge(parts: list, n: int) -> np.ndarray:
+    """Cells of n rows from [(rows, cells)] (rows not in any part stay empty)."""
+    width = max(c.shape[1] for _, c in parts)
+    stack = [np.pad(c, ((0, 0), (0, width - c.shape[1]))) if c.shape[1] < width else c
+             for _, c in parts] + [np.zeros((1, width), np.uint8)]
+    index = np.full(n, sum(len(r) for r, _ in parts), np.intp)
+    at = 0
+    for rows, _ in parts:
+        index[rows] = np.arange(at, at + rows.size)
+        at += rows.size
+    return _rows(np.concatenate(stack), index)
+
+
+def _signed(cells: np.ndarray, neg: np.ndarray) -> np.ndarray:
+    if not neg.any():
+        return cells
+    return np.hstack([np.where(neg, np.uint8(45), np.uint8(0))[:, None], cells])
+
+
+def _bytes_cells(strings: list) -> np.ndarray:
+    """Cells of arbitrary strings (no NUL or newline in them)."""
+    if not strings:
+        return np.zeros((0, 0), np.uint8)
+    text = np.frombuffer(("\n".join(strings) + "\n").encode(), np.uint8)
+    ends = np.flatnonzero(text == 10)
+    starts = np.concatenate(([0], ends[:-1] + 1))
+    width = int((ends - starts).max())
+    padded = np.concatenate((text, np.zeros(width, np.uint8)))
+    cells = np.lib.stride_tricks.sliding_window_view(padded, max(width, 1))[starts, :width]
+    cells[np.arange(width) >= (ends - starts)[:, None]] = 0
+    return cells
+
+
+def _python_cells(values: np.ndarray) -> np.ndarray:
+    """repr() of floats, str() of anything else; repeated floats formatted once."""
+    if values.dtype == np.float64 and values.size > 64:
+        uniq, first, inverse = np.unique(values.view(np.uint64), return_index=True, return_inverse=True)
+        if uniq.size * 2 <= values.size:
+            return _rows(_python_cells(values[first]), inverse.reshape(-1))
+    items = values.tolist()
+    if values.dtype == np.float64:
+        return _bytes_cells(list(map(repr, items)))
+    return _bytes_cells([repr(v) if isinstance(v, float) else str(v) for v in items])
+
+
+def _round_trip(x: np.ndarray, p):
+    """(how many of n0-2 … n0+2 give n/p == x, the one that does), n0 = rint(x·p), p = 10**k.
+
+    n/10**k is the correctly rounded float of the decimal n·10**-k (both exact below 2**53),
+    so it equals x exactly when that decimal string round-trips.  The integers that
+    round-trip form a run around x·10**k that n0 is within 1 of: if any exist, one is in
+    n0-1 … n0+1, and if two exist, two are in n0-2 … n0+2.  Broadcasts x against p."""
+    n0 = np.rint(x * p)
+    count = np.zeros(n0.shape, np.uint8)
+    step = np.zeros(n0.shape)
+    for d in (-2.0, -1.0, 1.0, 2.0, 0.0):
+        hit = (n0 + d) / p == x
+        count += hit.view(np.uint8)
+        if d:
+            step += d * hit
+    count[n0 >= _EXACT] = 5                 # too many digits: left to repr()
+    return count, n0 + step
+
+
+_P10 = 10.0 ** np.arange(19)                # exact powers of ten
+
+
+def _first_decimals(x: np.ndarray, k_from: int, k_to: int):
+    """(k, n) of the smallest k in [k_from, k_to] where any n round-trips, k = -1 where
+    none or more than one does; all k at once, in blocks."""
+    k_out = np.full(x.size, -1, np.int8)
+    n_out = np.zeros(x.size)
+    p = _P10[k_from:k_to + 1]
+    for at in range(0, x.size, 4096):
+        count, n = _round_trip(x[at:at + 4096, None], p)
+        first = (count > 0).argmax(axis=1)
+        rows = np.arange(first.size)
+        ok = count[rows, first] == 1
+        k_out[at:at + 4096] = np.where(ok, first + k_from, -1)
+        n_out[at:at + 4096] = np.where(ok, n[rows, first], 0)
+    return k_out, n_out
+
+
+def _shortest_decimals(a: np.ndarray):
+    """(k, n) with a == n / 10**k for the smallest such k, or k = -1 where repr() must decide.
+
+    Unique is the point: when exactly one integer n round-trips at k, a string with fewer
+    decimals that round-trips is n with its trailing zeros cut (it would be a second
+    candidate otherwise), so repr()'s digits are n's without them; when none does, none
+    with fewer decimals does either.  So a k guessed from a sample is tested first, and only
+    the values it leaves open are searched (upwards from k+1, or from 0 where k was
+    ambiguous)."""
+    if a.size == 0:
+        return np.zeros(0, np.int8), np.zeros(0)
+    sample, _ = _first_decimals(a[::max(1, a.size // 16)], 0, 18)
+    found = sample[sample >= 0]
+    guess = int(np.bincount(found).argmax()) if found.size else 0
+    count, n = _round_trip(a, _P10[guess])
+    k = np.where(count == 1, guess, -1).astype(np.int8)
+    n[count != 1] = 0
+    for _ in range(guess):                  # cut trailing zeros
+        cut = (k > 0) & (n == 10 * np.floor(n / 10))       # (exact below 2**53; fmod is slow)
+        if not cut.any():
+            break
+        k -= cut.view(np.int8)
+        n = np.where(cut, n / 10, n)
+    if (count == 1).all():
+        return k, n
+    for idx, k_from, k_to in ((np.flatnonzero(count == 0), guess + 1, 18),
+                              (np.flatnonzero(count > 1), 0, guess - 1)):
+        if idx.size and k_from <= k_to:
+            k[idx], n[idx] = _first_decimals(a[idx], k_from, k_to)
+    return k, n
+
+
+def _fixed_cells(n: np.ndarray, k: int, neg: np.ndarray) -> np.ndarray:
+    """Cells of ``[-]n / 10**k`` as repr() writes it (k >= 1 decimals, "12.0" for k = 0)."""
+    n = n.astype(np.uint64)
+    if k == 0:
+        whole, frac = n, None
+    else:
+        whole, frac = np.divmod(n, _POW10_U64[k])
+    parts = [_int_cells(whole, None), np.full((n.size, 2), 46, np.uint8)]
+    parts[1][:, 1] = 0
+    parts.append(_int_cells(frac, None, k) if k else np.full((n.size, 1), 48, np.uint8))
+    return _signed(np.hstack(parts), neg)
+
+
+def _float_cells(values: np.ndarray) -> np.ndarray:
+    a = np.abs(values)
+    fast = (a == 0) | ((a >= _REPR_MIN) & (a < _REPR_MAX))      # NaN: False
+    neg = np.signbit(values)
+    if fast.all():
+        k, n = _shortest_decimals(a)
+    else:
+        idx = np.flatnonzero(fast)
+        k = np.full(values.size, -1, np.int8)
+        n = np.zeros(values.size)
+        k[idx], n[idx] = _shortest_decimals(a[idx])
+    ks = np.bincount(k.astype(np.int64) + 1, minlength=20)
+    if ks[1:].max() == values.size:                               # one k for all
+        kk = int(ks[1:].argmax())
+        return _fixed_cells(n, kk, neg)
+    parts = []
+    for kk in np.flatnonzero(ks).tolist():
+        rows = np.flatnonzero(k == kk - 1)
+        cells = _python_cells(values[rows]) if kk == 0 else _fixed_cells(n[rows], kk - 1, neg[rows])
+        parts.append((rows, cells))
+    return _merge(parts, values.size)
+
+
+def column_cells(values: np.ndarray, present: np.ndarray | None = None,
+                 is_int: bool = False, codes: np.ndarray | None = None) -> np.ndarray:
+    """Cells of one column: ints as ints, floats as repr() writes them, empty where not present.
+
+    ``codes`` (small non-negative ints, equal where the values are equal, e.g. the raw
+    signal values) let repeated values be formatted once."""
     if present is not None and not present.all():
-        cells = np.full(values.size, "", dtype=object)
-        cells[present] = format_column(values[present], None, is_int)
-        return cells.tolist()
+        sub = column_cells(values[present], None, is_int, None if codes is None else codes[present])
+        return _merge([(np.flatnonzero(present), sub)], values.size)
+    if codes is not None and values.size > 64:
+        seen = np.zeros(int(codes.max()) + 1, np.intp)
+        seen[codes] = np.arange(codes.size)                 # one row per distinct code
+        first = np.flatnonzero(np.bincount(codes))
+        if first.size * 3 <= values.size:
+            index = np.zeros(seen.size, np.intp)
+            index[first] = np.arange(first.size)
+            return _rows(column_cells(values[seen[first]], None, is_int), index[codes])
     if values.dtype == object:
-        return [repr(v) if isinstance(v, float) else str(v) for v in values.tolist()]
+        return _python_cells(values)
     if is_int and values.dtype.kind == "f":
         values = values.astype(np.int64)
-    if values.size > 64:                         # few distinct values: format each once
-        bits = np.ascontiguousarray(values).view(f"u{values.itemsize}")   # keeps -0.0, NaNs
-        uniq, first, inverse = np.unique(bits, return_index=True, return_inverse=True)
-        if uniq.size * 4 <= values.size:
-            return np.array(list(map(repr, values[first].tolist())), dtype=object)[inverse].tolist()
-    return list(map(repr, values.tolist()))     # repr: shortest string that round-trips
+    if values.dtype.kind == "u":
+        return _int_cells(values, None)
+    if values.dtype.kind in "ib":
+        v = values.astype(np.int64)
+        neg = v < 0
+        mag = np.where(neg, (-(v + 1)).astype(np.uint64) + np.uint64(1), v.astype(np.uint64))
+        return _int_cells(mag, neg)
+    return _float_cells(values.astype(np.float64, copy=False))
+
+
+def table_bytes(columns: list) -> bytes:
+    """CSV rows (``a,b,c\\n``) of equally long cell columns."""
+    n = columns[0].shape[0]
+    width = sum(c.shape[1] + 1 for c in columns)
+    out = np.empty((n, width), np.uint8)
+    at = 0
+    for c in columns:
+        out[:, at:at + c.shape[1]] = c
+        at += c.shape[1] + 1
+        out[:, at - 1] = 44
+    out[:, -1] = 10
+    return out.tobytes().translate(None, b"\0")
+
+
+def format_column(values: np.ndarray, present: np.ndarray | None = None,
+                  is_int: bool = False) -> list[str]:
+    """Cells of one column as strings: ints as ints, floats round-trip exact (repr), ''
+    where not present."""
+    if np.asarray(values).size == 0:
+        return []
+    return table_bytes([column_cells(np.asarray(values), present, is_int)]).decode().split("\n")[:-1]
 
 
 class _CsvSink:
     """Appends rows to DIR/<name>.csv (truncated on first use in this run)."""
 
-    def __init__(self, out: Path):
-        self.out, self.started = out, set()
+    MAX_OPEN = 64
 
-    def write(self, name: str, header: list[str], columns: list[list[str]]) -> None:
-        path = self.out / (re.sub(r"[^A-Za-z0-9_.-]", "_", name) + ".csv")
-        first = name not in self.started
-        self.started.add(name)
-        with open(path, "w" if first else "a", encoding="utf-8", newline="") as f:
-            if first:
-                f.write(",".join(header) + "\n")
-            f.write("\n".join(map(",".join, zip(*columns))) + "\n")
+    def __init__(self, out: Path):
+        self.out, self.files, self.started = out, {}, set()
+
+    def write(self, name: str, header: list[str], columns: list[np.ndarray]) -> None:
+        f = self.files.get(name)
+        if f is None:
+            if len(self.files) >= self.MAX_OPEN:       # many messages: reopen on demand
+                self.close()
+            path = self.out / (re.sub(r"[^A-Za-z0-9_.-]", "_", name) + ".csv")
+            f = self.files[name] = open(path, "ab" if name in self.started else "wb")
+            if name not in self.started:
+                f.write((",".join(header) + "\n").encode())
+                self.started.add(name)
+        f.write(table_bytes(columns))
 
     def close(self) -> None:
-        pass
+        for f in self.files.values():
+            f.close()
+        self.files = {}
 
 
 class _ParquetSink:
@@ -147,9 +390,19 @@ class LogDecoder:
         return msg, False
 
     def feed(self, chunk) -> None:
-        rows = np.flatnonzero(chunk.kind == KIND_DATA)
-        key = chunk.arbitration_id[rows].astype(np.int64) | (chunk.is_extended[rows].astype(np.int64) << 32)
-        uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        data = chunk.kind == KIND_DATA
+        rows = np.arange(data.size) if data.all() else np.flatnonzero(data)
+        ids = chunk.arbitration_id[rows]
+        if ids.size and ids.max() < 0x800 and not chunk.is_extended[rows].any():   # 11-bit: no sort
+            counts = np.bincount(ids, minlength=0x800)
+            uniq = np.flatnonzero(counts)
+            counts = counts[uniq]
+            slot = np.zeros(0x800, np.intp)
+            slot[uniq] = np.arange(uniq.size)
+            inverse = slot[ids]
+        else:
+            key = ids.astype(np.int64) | (chunk.is_extended[rows].astype(np.int64) << 32)
+            uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
         messages, target = [], np.full(uniq.size, -1, np.int64)
         index = {}
         for u, (k, c) in enumerate(zip(uniq.tolist(), counts.tolist())):
@@ -164,8 +417,8 @@ class LogDecoder:
             target[u] = index.setdefault(msg.name, len(messages))
             if target[u] == len(messages):
                 messages.append(msg)
-        which = target[inverse]
-        order = np.argsort(which, kind="stable")           # log order within each message
+        which = target[inverse].astype(np.int16 if len(messages) < 2 ** 15 else np.int64)
+        order = np.argsort(which, kind="stable")           # log order within each message (radix)
         bounds = np.searchsorted(which[order], np.arange(len(messages) + 1))
         for i, msg in enumerate(messages):
             self._decode(msg, chunk, rows[order[bounds[i]:bounds[i + 1]]])
@@ -180,11 +433,13 @@ class LogDecoder:
         if not ok.any():
             return
         header = ["timestamp"] + dec.names
-        fmt = _arrow_column if self.parquet else format_column
+        fmt = _arrow_column if self.parquet else column_cells
         cols = [fmt(chunk.timestamp[rows][ok], None, False)]
         for name in dec.names:
             present = res.present.get(name)
-            cols.append(fmt(res[name][ok], None if present is None else present[ok], dec.is_int[name]))
+            args = (res[name][ok], None if present is None else present[ok], dec.is_int[name])
+            code = res.codes.get(name)
+            cols.append(fmt(*args) if self.parquet or code is None else fmt(*args, code[ok]))
         self.sink.write(msg.name, header, cols)
 
     def nothing_decodable(self) -> str | None:

@@ -281,66 +281,142 @@ def _result(ts, ident, kind, dlc, payload):
     return ts, can_id, ext, KIND_ERROR if err else kind, dlc, payload
 
 
-def _gather(arr: np.ndarray, start: np.ndarray, width: int) -> np.ndarray:
-    idx = np.minimum(start[:, None] + np.arange(width), arr.size - 1)
-    return arr[idx]
+_MAX_FAST_LINE = 128      # longer lines always take the per-line parser
+_TEMPLATES_PER_LENGTH = 4
 
 
-def _fast_block(arr, starts, ends):
-    """Vectorised parse of the common ``(sec.frac) iface ID#DATA`` lines (classic frames,
-    single spaces).  Returns (ok mask, ts, ids, ext, dlc, data, kind) for the ok rows."""
-    n = starts.size
+def _template(line: bytes):
+    """Column positions of a ``(sec.frac) iface ID#DATA[ R|T]`` line, or None.  Rows that fit
+    them are checked byte by byte (_fixed_layout), so they mean exactly what the per-line
+    parser makes of them."""
+    close = line.find(b")")
+    if line[:1] != b"(" or close < 0 or line[close + 1:close + 2] != b" ":
+        return None
+    dot = line.find(b".", 1, close)
+    sp2 = line.find(b" ", close + 2)
+    hsh = line.find(b"#", sp2 + 1) if sp2 > close + 2 else -1
+    if dot < 2 or dot > close - 2 or close > 18 or hsh < 0:
+        return None
+    end = len(line)
+    dend = end - 2 if end - hsh > 2 and line[end - 2:end - 1] == b" " else end
+    if not (1 <= hsh - sp2 - 1 <= 8 and 0 <= dend - hsh - 1 <= 16 and (dend - hsh - 1) % 2 == 0):
+        return None
+    return dot, close, sp2, hsh, dend, end
 
-    def locate(ch, want):
-        pos = np.flatnonzero(arr == ch)
-        line = np.searchsorted(starts, pos, "right") - 1
-        cnt = np.bincount(line, minlength=n)
-        first = np.cumsum(cnt) - cnt
-        got = [pos[np.minimum(first + k, max(pos.size - 1, 0))] if pos.size else
-               np.zeros(n, np.int64) for k in range(want)]
-        return cnt == want, got
 
-    ok = (ends - starts <= 120) & (arr[np.minimum(starts, arr.size - 1)] == ord("("))
-    one_close, (close,) = locate(ord(")"), 1)
-    one_hash, (hsh,) = locate(ord("#"), 1)
-    two_sp, (sp1, sp2) = locate(ord(" "), 2)
-    ok &= one_close & one_hash & two_sp & (sp1 == close + 1) & (sp2 > sp1 + 1) & (hsh > sp2)
-    id_len, dlen, ts_len = hsh - sp2 - 1, ends - hsh - 1, close - starts - 1
-    ok &= ((id_len == 3) | (id_len == 8)) & (dlen >= 0) & (dlen <= 16) & (dlen % 2 == 0)
-    ok &= (ts_len >= 3) & (ts_len <= 17)
-    rows = np.flatnonzero(ok)
-    id_len, dlen, ts_len = id_len[rows], dlen[rows], ts_len[rows]
-    # timestamp: exact integer of all digits, then one correctly rounded division
-    g = _gather(arr, starts[rows] + 1, 17)
-    m = np.arange(17) < ts_len[:, None]
-    dig, dot = (g >= 48) & (g <= 57) & m, (g == 46) & m
-    good = ((dig | dot) == m).all(1) & (dot.sum(1) == 1)
-    dot_at = dot.argmax(1)
-    good &= (dot_at >= 1) & (dot_at < ts_len - 1)
-    num = np.zeros(rows.size, np.int64)
-    for k in range(17):
-        num = np.where(dig[:, k], num * 10 + (g[:, k].astype(np.int64) - 48), num)
-    good &= num < 2 ** 53
-    ts = num.astype(np.float64) / 10.0 ** (ts_len - dot_at - 1)
-    # identifier and payload hex digits
-    h = _HEXVAL[_gather(arr, sp2[rows] + 1, 8)]
-    m = np.arange(8) < id_len[:, None]
-    good &= ((h < 16) | ~m).all(1)
-    val = np.zeros(rows.size, np.int64)
-    for k in range(8):
-        val = np.where(m[:, k], val * 16 + h[:, k], val)
-    h = _HEXVAL[_gather(arr, hsh[rows] + 1, 16)]
-    m = np.arange(16) < dlen[:, None]
-    good &= ((h < 16) | ~m).all(1)
-    h = np.where(m, h, 0).astype(np.uint8)
-    data = (h[:, 0::2] << 4) | h[:, 1::2]
-    ext = id_len == 8
+def _hex_values(x: np.ndarray):
+    """(values, all-hex per column) of hex digit bytes, rows = digit positions."""
+    y = x | np.uint8(0x20)                    # 'A'-'F' -> 'a'-'f'; digits unchanged
+    y -= np.uint8(48)                         # digits 0-9, 'a'-'f' 49-54
+    value = y - np.uint8(39)                  # letters 10-15; digits wrap above 216
+    np.minimum(y, value, out=value)
+    # '`' and '@' (y == 48) would pass as 9; every other non-hex byte ends up above 15
+    return value, (value.max(axis=0, initial=0) < 16) & ~(y == 48).any(axis=0)
+
+
+def _decimal(digits: np.ndarray) -> np.ndarray:
+    """int64 value of decimal digit rows (values 0..9), most significant first."""
+    num = None
+    for a in range(0, digits.shape[0], 9):          # 9 digits at a time in uint32
+        part = digits[a].astype(np.uint32)
+        for row in digits[a + 1:a + 9]:
+            part *= np.uint32(10)
+            part += row
+        num = part.astype(np.int64) if num is None else num * 10 ** len(digits[a:a + 9]) + part
+    return num
+
+
+def _fixed_layout(g: np.ndarray, layout):
+    """Values of the rows of ``g`` (m, L) that fit ``layout``: (ok, ts, id, ext, dlc, data, kind).
+    Works on the transposed block (one contiguous row per column: vectorised column checks)."""
+    dot, close, sp2, hsh, dend, end = layout
+    t = g.T.copy()
+    ok = (t[0] == 40) & (t[dot] == 46) & (t[close] == 41) & (t[close + 1] == 32) & (t[sp2] == 32) \
+        & (t[hsh] == 35)
+    digits = np.concatenate((t[1:dot], t[dot + 1:close])) - np.uint8(48)
+    ok &= digits.max(axis=0) < 10
+    iface = t[close + 2:sp2]
+    ok &= (((iface - np.uint8(9)) > 4) & (iface != 32)).all(axis=0)     # not bytes.isspace()
+    idv, id_hex = _hex_values(t[sp2 + 1:hsh])
+    d, data_hex = _hex_values(t[hsh + 1:dend])
+    ok &= id_hex & data_hex
+    if dend < end:                                       # " R" / " T" after the data
+        flag = t[dend + 1] | np.uint8(0x20)
+        ok &= (t[dend] == 32) & ((flag == 114) | (flag == 116))
+    num = _decimal(digits)
+    ok &= num < 2 ** 53
+    val = idv[0].astype(np.int64)
+    for row in idv[1:]:
+        val = (val << 4) | row
+    ext = hsh - sp2 - 1 > 3
     err = ext & ((val & CAN_ERR_FLAG) != 0)
-    good &= err | (val <= np.where(ext, CAN_EFF_MASK, 0x7FF))
-    ok[rows[~good]] = False
-    s = good
-    return (ok, ts[s], np.where(err, val & CAN_EFF_MASK, val)[s], ext[s], (dlen // 2)[s],
-            data[s], np.where(err, KIND_ERROR, KIND_DATA)[s])
+    ok &= err | (val <= (CAN_EFF_MASK if ext else 0x7FF))
+    rows = None if ok.all() else np.flatnonzero(ok)
+    pick = (lambda a: a) if rows is None else (lambda a: a[..., rows])
+    n = (dend - hsh - 1) // 2
+    data = np.zeros((8, ok.size if rows is None else rows.size), np.uint8)
+    d = pick(d)
+    data[:n] = (d[0::2] << 4) | d[1::2]
+    ts = pick(num).astype(np.float64) / float(10 ** (close - dot - 1))
+    val, err = pick(val), pick(err)
+    if ext:
+        val = np.where(err, val & CAN_EFF_MASK, val)
+    return (ok, ts, val, np.full(ts.size, ext), np.full(ts.size, n, np.uint8), data.T,
+            np.where(err, KIND_ERROR, KIND_DATA).astype(np.uint8))
+
+
+def _fast_block(arr, buf, starts, ends):
+    """Vectorised parse of the lines in the usual ``candump -L`` layout, grouped by length:
+    per group a layout is taken from its first line and every row checked against it.
+    Returns (ok mask, ts, ids, ext, dlc, data, kind) for the ok rows, in row order."""
+    n = starts.size
+    lengths = ends - starts
+    ok = np.zeros(n, bool)
+    parts = []
+    fits = np.flatnonzero((lengths >= 8) & (lengths <= _MAX_FAST_LINE))
+    if fits.size == 0:
+        return ok, *_empty_cols()
+    by_len = fits[np.argsort(lengths[fits].astype(np.uint8), kind="stable")]
+    lens = lengths[by_len]
+    cuts = np.flatnonzero(np.diff(lens)) + 1
+    for group in np.split(by_len, cuts):
+        width = int(lengths[group[0]])
+        stride = int(starts[group[-1]] - starts[group[0]]) // max(group.size - 1, 1)
+        if group.size > 1 and stride >= width and starts[group[-1]] + width <= arr.size and \
+                np.array_equal(starts[group], starts[group[0]] + stride * np.arange(group.size)):
+            g = np.lib.stride_tricks.as_strided(arr[starts[group[0]]:], (group.size, width), (stride, 1))
+        else:
+            g = np.lib.stride_tricks.sliding_window_view(arr, width)[starts[group]]   # (not np.take:
+            # that copies the whole overlapping view first)
+        todo = np.arange(group.size)
+        for _ in range(_TEMPLATES_PER_LENGTH):
+            s = int(starts[group[todo[0]]])
+            layout = _template(buf[s:s + width])
+            if layout is None:            # this line is for the per-line parser
+                todo = todo[1:]
+                if todo.size == 0:
+                    break
+                continue
+            res = _fixed_layout(g[todo] if todo.size < group.size else g, layout)
+            hit = todo[res[0]]
+            ok[group[hit]] = True
+            parts.append((group[hit], res[1:]))
+            todo = todo[~res[0]]
+            if todo.size == 0:
+                break
+    if not parts:
+        return ok, *_empty_cols()
+    rows = np.concatenate([p[0] for p in parts])
+    cols = [np.concatenate([p[1][k] for p in parts]) for k in range(6)]
+    if len(parts) > 1 or not np.all(rows[1:] > rows[:-1]):
+        order = np.argsort(rows, kind="stable")
+        cols = [c[order] for c in cols]
+    return ok, *cols
+
+
+def _empty_cols():
+    return (np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), np.zeros(0, np.uint8),
+            np.zeros((0, 8), np.uint8), np.zeros(0, np.uint8))
 
 
 def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
@@ -352,13 +428,16 @@ def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
     if starts[-1] == arr.size:            # no partial last line
         starts, ends = starts[:-1], ends[:-1]
     ends = ends - ((ends > starts) & (arr[np.maximum(ends - 1, 0)] == 13))
-    ok, *fast = _fast_block(arr, starts, ends)
+    ok, *fast = _fast_block(arr, buf, starts, ends)
+    rest = np.flatnonzero(~ok & (ends > starts))       # empty lines: skipped
+    if rest.size == 0:
+        return _make_chunk(fast, source)
     n = starts.size
     cols = [np.zeros(n, t) for t in _DTYPES[:4]] + [np.zeros((n, 8), np.uint8), np.zeros(n, np.uint8)]
     for col, vals in zip(cols, fast):
         col[ok] = vals
     rows, results, err_rows = [], [], set()
-    for i in np.flatnonzero(~ok & (ends > starts)).tolist():   # empty lines: skipped
+    for i in rest.tolist():
         line = buf[starts[i]:ends[i]]
         res = parse_candump_line(line)
         if res:

@@ -1,0 +1,328 @@
+"""python -m tools.bench — the emulator against its budgets and against the tools users would
+pick instead, side by side in one run.
+
+    python -m tools.bench [--quick | --long] [--frames N] [--seconds S] [--json PATH]
+                          [--only SECTION,...] [--keep DIR]
+
+Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start analysis,
+CWT vs PyWavelets), bus (output period and jitter seen by an independent listener process,
+drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
+drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
+``cantools decode``, on a generated candump log), analysis (a long log with many starts).
+
+Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
+and noisy, so compare within a run, not across runs.  The bus and load sections open
+udp_multicast buses and run only inside a private network namespace
+(``../shared/tools/in-private-netns``, IN_PRIVATE_NETNS=1) or with CAN_ALLOW_MULTICAST=1;
+elsewhere they are reported as skipped.  ``--quick`` is a smoke run (seconds, small sizes);
+``--long`` runs the bus 10 minutes (the drift check) and decodes 2,000,000 frames.
+Exit status 0 (targets missed are reported, not failures), 2 on bad arguments.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from pathlib import Path
+
+SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
+ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
+          "15-38 ms (python-can issues 1176, 1262)")
+
+
+def _config(args) -> dict:
+    quick, long = args.quick, args.long
+    return {"tick_starts": 1 if quick else 3, "analysis_repeat": 5 if quick else 20,
+            "cwt_repeat": 50 if quick else 300, "plant_starts": 1 if quick else 5,
+            "bus_seconds": args.seconds or (3.0 if quick else 600.0 if long else 15.0),
+            "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
+            "udp_rates": () if quick else (64000, 96000),
+            "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20}
+
+
+# --------------------------------------------------------------------------- sections
+def run_plant(cfg, tmp):
+    from tools.bench_ecu import plant_speed
+    return plant_speed(cfg["plant_starts"])
+
+
+def run_ecu(cfg, tmp):
+    from tools import bench_ecu
+    captured = []
+    out = {"ticks": bench_ecu.tick_costs(starts=cfg["tick_starts"], capture=captured)}
+    out["analysis"] = bench_ecu.analysis_times(captured, cfg["analysis_repeat"])
+    out["cwt"] = bench_ecu.cwt_comparison(captured, cfg["cwt_repeat"])
+    out["filler_capacity"] = bench_ecu.filler_capacity()
+    out["model_switch"] = bench_ecu.model_switch_cost()
+    return out
+
+
+def run_bus(cfg, tmp):
+    from tools.bench_live import timing_run
+    return timing_run(cfg["bus_seconds"])
+
+
+def run_load(cfg, tmp):
+    from tools.bench_live import load_run
+    return load_run(cfg["load_rates"], cfg["load_seconds"], cfg["udp_rates"])
+
+
+def run_decode(cfg, tmp):
+    import dbc
+    from tools.bench_offline import decode_comparison
+    return decode_comparison(tmp / "decode", cfg["frames"], str(dbc.DBC_PATH), cfg["cantools_frames"])
+
+
+def run_analysis(cfg, tmp):
+    from tools.bench_offline import offline_analysis
+    return offline_analysis(tmp / "analysis", cfg["analysis_starts"])
+
+
+NEEDS_BUS = {"bus", "load"}
+
+
+# ----------------------------------------------------------------------------- targets
+def _get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def targets(r: dict, cfg: dict) -> list[dict]:
+    """[{target, figure, met}] for every budget of the issue (met None: not measured)."""
+    out = []
+
+    def add(name, figure, ok, note=""):
+        out.append({"target": name, "figure": figure, "met": None if figure is None else bool(ok),
+                    **({"note": note} if note else {})})
+
+    for cyc, lim in (("10ms", 1.0), ("1ms", 2.0)):
+        v = _get(r, "ecu", "ticks", cyc, "cpu_ms", "p99")
+        add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input", v, v is not None and v <= lim)
+    v = _get(r, "ecu", "analysis", "p50")
+    add("post-start analysis <= 20 ms (median of repeats; max in the table)", v, v is not None and v <= 20)
+    v = _get(r, "bus", "ecu_rss_mb")
+    add("ECU RSS <= 150 MB (VmHWM of the live process)", v, v is not None and v <= 150)
+    for name in ("EcuTorqueEstimate", "EcuStatus"):
+        v = _get(r, "bus", "timing", name, "jitter_ms", "p99")
+        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0)
+        d = _get(r, "bus", "timing", name, "drift_ms_per_10min")
+        e = _get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
+        secs = _get(r, "bus", "seconds")
+        note = "" if secs and secs >= 600 else f"extrapolated from {secs:g} s" if secs else ""
+        add(f"{name} no drift over 10 min (|drift| - 2 sigma < 1 ms / 10 min)", d,
+            d is not None and e is not None and abs(d) - e < 1.0,
+            f"{note}; +-{e} ms at 2 sigma" if e is not None else note)
+    v = _get(r, "load", "ecu_max_ok_rate")
+    add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750)
+    sp = _get(r, "decode", "speedup_cpu")
+    n = _get(r, "decode", "frames")
+    add("tools.decode >= 10x the per-frame LogReader script (CPU time)", sp, sp is not None and sp >= 10,
+        "" if n is None or n >= 2_000_000 else f"on {n:,} frames, not 2,000,000")
+    same = _get(r, "decode", "identical_csv", "same")
+    add("identical CSV values", same, same)
+    full, quarter = _get(r, "decode", "tools_decode", "max_rss_mb"), _get(r, "decode", "tools_decode_quarter_log", "max_rss_mb")
+    add("decode memory bounded (peak RSS full log <= 1.25 x quarter log + 10 MB)",
+        full, full is not None and quarter is not None and full <= 1.25 * quarter + 10)
+    v = _get(r, "plant", "x_realtime")
+    add("plant >= 50x faster than real time", v, v is not None and v >= 50)
+    return out
+
+
+# ------------------------------------------------------------------------------ table
+def _f(v, unit="", nd=2):
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        v = round(v, nd)
+    return f"{v:,}{unit}" if isinstance(v, (int, float)) else f"{v}{unit}"
+
+
+def _stats(d, unit=" ms"):
+    return "-" if not d else " / ".join(_f(d.get(k), "", 3) for k in ("p50", "p99", "max")) + unit
+
+
+def table(r: dict, cfg: dict) -> str:
+    rows = []
+
+    def row(section, metric, value):
+        rows.append((section, metric, value))
+
+    m = r.get("meta", {})
+    row("machine", f"{m.get('cpus')} CPUs, python {m.get('python')}; load average at start / end",
+        f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_start', ()))} / "
+        f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_end', ()))}")
+
+    for key, res in r.items():
+        if isinstance(res, dict) and ("error" in res or "skipped" in res) and key in SECTIONS:
+            row(key, "(not measured)", res.get("skipped") or "error: " + res["error"])
+    e = r.get("ecu", {})
+    for cyc, t in (e.get("ticks") or {}).items():
+        row("ecu", f"tick CPU p50/p99/max, {cyc} input ({t['frames']} frames, {t['ticks']} ticks)", _stats(t["cpu_ms"]))
+        row("ecu", f"tick wall p50/p99/max, {cyc} input; ticks over 20 ms", _stats(t["wall_ms"]) + f"; {t['overruns']}")
+        row("ecu", f"  without the {len(t['report_tick_cpu_ms'])} report ticks: CPU p50/p99/max; report ticks",
+            _stats(t["cpu_ms_without_report_ticks"]) + "; " + ", ".join(f"{c:.1f}" for c in t["report_tick_cpu_ms"]) + " ms")
+    a = e.get("analysis") or {}
+    if "p50" in a:
+        row("ecu", f"post-start analysis ({a['samples']} samples at {a['rate_hz']:g} Hz) p50/p99/max", _stats(a))
+    for name, c in (e.get("cwt") or {}).items():
+        row("ecu", f"CWT {name}, {c['scales']} scales: ecu.cwt vs pywt.cwt(fft)",
+            f"{c['ecu_cwt_ms']:.3f} ms vs {c['pywt_cwt_fft_ms']:.3f} ms ({c['speedup']}x)")
+    fc = e.get("filler_capacity") or {}
+    if fc:
+        row("ecu", "in-process input capacity (CPU per filler frame)",
+            f"{_f(fc['capacity_frames_per_s'])} frames/s ({fc['filler_us_per_frame']} us/frame)")
+    ms = e.get("model_switch") or {}
+    if ms:
+        row("ecu", "ESKF adopts learned model (report tick): default BLAS threads vs OPENBLAS_NUM_THREADS=1",
+            f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} CPU")
+    b = r.get("bus", {})
+    for name, t in (b.get("timing") or {}).items():
+        row("bus", f"{name} period p50/p99/max (nominal {t['nominal_ms']:g} ms)", _stats(t["period_ms"]))
+        row("bus", f"{name} jitter p50/p99/max; drift", _stats(t["jitter_ms"]) +
+            f"; {t['drift_ms_per_10min']:+.2f} +-{t['drift_2sigma_ms_per_10min']:.2f} ms/10 min; {t['missing']} missing")
+    if b.get("timing"):
+        row("bus", "anchor", ANCHOR)
+        s = b.get("ecu_stopped") or {}
+        row("bus", "live ECU ticks / overruns / tick wall p99 / max",
+            f"{s.get('ticks')} / {s.get('overruns')} / {_f(s.get('tick_ms_p99'), ' ms')} / {_f(s.get('tick_ms_max'), ' ms')}")
+        row("bus", "ECU peak RSS (VmHWM)", _f(b.get("ecu_rss_mb"), " MB"))
+        st = b.get("startup") or {}
+        row("startup", "ECU spawn -> ready line / first frame", f"{_f(st.get('ecu_ready_s'), ' s', 3)} / {_f(st.get('ecu_first_frame_s'), ' s', 3)}")
+        row("startup", "plant spawn -> ready line / first frame", f"{_f(st.get('plant_ready_s'), ' s', 3)} / {_f(st.get('plant_first_frame_s'), ' s', 3)}")
+    ld = r.get("load", {})
+    for s in ld.get("ecu") or []:
+        again = s.get("first_try")
+        row("load", f"ECU at {_f(s['sent_rate'])} frames/s sent", f"lost {s['lost']}, overruns {s['overruns']}, "
+            f"tick p99 {_f(s['tick_ms_p99'], ' ms')}, {'ok' if s['ok'] else 'FAIL'}" +
+            (f" (retried: first run lost {again['lost']}, overruns {again['overruns']})" if again else ""))
+    for s in ld.get("udp") or []:
+        row("load", f"bare udp_multicast receiver at {_f(s['sent_rate'])} frames/s",
+            f"lost {s['lost']} of {_f(s['sent'])}; python-can recv {s.get('recv_cpu_us_per_frame')} us CPU/frame")
+    if ld.get("ecu"):
+        row("load", "ECU clean up to (below its first failed step); udp_multicast first loss",
+            f"{_f(ld.get('ecu_max_ok_rate'))} frames/s; {_f(ld.get('udp_first_loss_rate'))} frames/s "
+            "(saturated classical CAN at 1 Mbit/s: ~7,400 worst case, ~8,750 typical)")
+    d = r.get("decode", {})
+    if "tools_decode" in d:
+        row("decode", "log", f"{d['frames']:,} frames, {d['log_mb']} MB candump -L")
+        for key, label in (("tools_decode", "python -m tools.decode"), ("logreader_script", "LogReader + decode_message + csv"),
+                           ("cantools_cli", "cantools decode CLI")):
+            x = d[key]
+            row("decode", f"{label}: frames/s wall (per CPU s); peak RSS",
+                f"{_f(x['frames_per_s'])} ({_f(x['frames_per_cpu_s'])}); {x['max_rss_mb']} MB"
+                + (f" [{x['frames']:,} frames]" if key == "cantools_cli" else ""))
+        row("decode", "speed-up tools.decode vs script: CPU time / wall", f"{d['speedup_cpu']}x / {d['speedup_wall']}x")
+        row("decode", "identical CSV files", f"{_f(d['identical_csv']['same'])} ({d['identical_csv']['files']} files, "
+            f"{d['identical_csv']['bytes']:,} bytes)")
+        fc, bd = d.get("fixed_costs", {}), d.get("breakdown", {})
+        row("decode", "fixed: python start / imports / whole run on 1 frame",
+            f"{_f(fc.get('python_start_s'), ' s', 3)} / {_f(fc.get('import_tools_decode_s'), ' s', 3)} / {_f(fc.get('decode_1_frame_s'), ' s', 3)}")
+        row("decode", "CPU split: parse / decode+format / CSV assembly+write",
+            f"{_f(bd.get('parse_cpu_s'), ' s', 3)} / {_f(bd.get('decode_format_cpu_s'), ' s', 3)} / {_f(bd.get('csv_write_cpu_s'), ' s', 3)}")
+        q = d.get("tools_decode_quarter_log") or {}
+        row("decode", "tools.decode peak RSS: full log vs quarter log", f"{d['tools_decode']['max_rss_mb']} MB vs {q.get('max_rss_mb')} MB")
+    an = r.get("analysis", {})
+    if "analysis" in an:
+        x = an["analysis"]
+        row("analysis", f"{an['tool']}", f"{an['starts']} starts: {x['wall_s']} s, {an['s_per_start']} s/start, "
+            f"peak RSS {x['max_rss_mb']} MB, {x.get('reports')} reports")
+        row("analysis", "python -m plant --log (writing that log)", f"{an['plant_log']['wall_s']} s for {an['log_frames']:,} frames")
+    p = r.get("plant", {})
+    if "x_realtime" in p:
+        row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
+            f"{p['run_wall_s']} s; set-up {p['setup_s']} s)")
+    for t in r.get("targets", []):
+        status = {True: "MET", False: "NOT MET", None: "not measured"}[t["met"]]
+        row("target", t["target"], f"{status}: {_f(t['figure'])}" + (f" ({t['note']})" if t.get("note") else ""))
+    w1 = max(len(s) for s, _, _ in rows) if rows else 5
+    w2 = max(len(m) for _, m, _ in rows) if rows else 5
+    lines = [f"{'section':<{w1}}  {'metric':<{w2}}  value", "-" * (w1 + w2 + 40)]
+    lines += [f"{s:<{w1}}  {m:<{w2}}  {v}" for s, m, v in rows]
+    return "\n".join(lines)
+
+
+# -------------------------------------------------------------------------------- main
+def _meta(args, cfg) -> dict:
+    return {"command": "python -m tools.bench " + " ".join(sys.argv[1:] if args._argv is None else args._argv),
+            "mode": "quick" if args.quick else "long" if args.long else "default", "config": cfg,
+            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
+            "load_avg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "multicast": _bus_ok()}
+
+
+def _bus_ok() -> bool:
+    from tools.bench_live import multicast_allowed
+    return multicast_allowed()
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m tools.bench", description=__doc__.split("\n\n")[0])
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--quick", action="store_true", help="smoke run: small sizes, seconds")
+    mode.add_argument("--long", action="store_true", help="10-minute bus run (drift), 2,000,000-frame decode")
+    p.add_argument("--frames", type=int, metavar="N", help="frames of the decode log (default 1,000,000)")
+    p.add_argument("--seconds", type=float, metavar="S", help="bus timing run length (default 15, --long 600)")
+    p.add_argument("--only", metavar="SECTION,...", help="comma-separated subset of: " + ",".join(SECTIONS))
+    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--keep", metavar="DIR", help="keep the generated logs and outputs in DIR")
+    args = p.parse_args(argv)
+    args._argv = argv
+    only = SECTIONS if not args.only else tuple(s.strip() for s in args.only.split(","))
+    bad = [s for s in only if s not in SECTIONS]
+    if bad or (args.frames is not None and args.frames < 100) or (args.seconds is not None and args.seconds < 1):
+        p.error(f"bad --only {bad}" if bad else "--frames must be >= 100 and --seconds >= 1")
+    args.sections = only
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    cfg = _config(args)
+    tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_"))
+    tmp.mkdir(parents=True, exist_ok=True)
+    results = {"meta": _meta(args, cfg)}
+    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load,
+               "decode": run_decode, "analysis": run_analysis}
+    try:
+        for name in SECTIONS:
+            if name not in args.sections:
+                results[name] = {"skipped": "not selected (--only)"}
+                continue
+            if name in NEEDS_BUS and not results["meta"]["multicast"]:
+                results[name] = {"skipped": "udp_multicast needs a private network namespace "
+                                            "(../shared/tools/in-private-netns) or CAN_ALLOW_MULTICAST=1"}
+                continue
+            print(f"bench: {name} ...", file=sys.stderr, flush=True)
+            t0 = time.perf_counter()
+            try:
+                results[name] = runners[name](cfg, tmp)
+            except Exception as exc:  # noqa: BLE001 - one section failing must not lose the rest
+                results[name] = {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())[:500]}",
+                                 "traceback": traceback.format_exc(limit=5)}
+            results[name + "_seconds"] = round(time.perf_counter() - t0, 1)
+    finally:
+        if not args.keep:
+            shutil.rmtree(tmp, ignore_errors=True)
+    results["meta"]["load_avg_end"] = os.getloadavg()
+    results["targets"] = targets(results, cfg)
+    print(table(results, cfg))
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
