@@ -198,8 +198,11 @@ class Eskf:
         hm = self.H
         self.y = np.array((engine_speed, isg_speed)) - hm @ s
         sm = hm @ p @ hm.T + self.R
-        k = np.linalg.solve(sm, hm @ p).T               # K = P Hᵀ S⁻¹
-        self.nis = float(self.y @ np.linalg.solve(sm, self.y))
+        a, b, c, d = sm[0, 0], sm[0, 1], sm[1, 0], sm[1, 1]
+        det = a * d - b * c
+        s_inv = np.array(((d, -b), (-c, a))) / det      # closed-form 2×2 inverse (half the step's
+        k = p @ hm.T @ s_inv                            # time went to np.linalg.solve); K = P Hᵀ S⁻¹
+        self.nis = float(self.y @ s_inv @ self.y)
         s = s + k @ self.y
         ikh = np.eye(6) - k @ hm
         p = ikh @ p @ ikh.T + k @ self.R @ k.T          # Joseph form

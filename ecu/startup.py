@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class StartConfig:
-    rest_speed_rpm: float = 30.0
+    rest_speed_rpm: float = 80.0      # an engine that stopped still rocks in its compression wells (±20-40 rpm)
     rest_hold_s: float = 0.1
     crank_torque_nm: float = 5.0
     crank_speed_rpm: float = 10.0

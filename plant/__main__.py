@@ -8,6 +8,12 @@ exit 2 (--debug: with traceback).  SIGINT/SIGTERM: stop, close the bus/log, prin
 """
 from __future__ import annotations
 
+import os
+
+# one BLAS thread: the small matrices here gain nothing from threads, and OpenBLAS's thread pool
+# costs tens of ms per call on a loaded 2-core machine (measured by tools.bench: 79 ms vs 0.7 ms)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import json
 import signal
