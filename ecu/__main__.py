@@ -3,8 +3,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
+
+# A 20 ms real-time task with tiny matrices: BLAS worker threads only add contention (on a
+# loaded 2-core machine OpenBLAS's spinning threads made one post-start analysis take 56 ms of
+# CPU instead of 3-7).  Set before numpy is first imported; the environment can still override.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,7 +87,14 @@ def run(args) -> int:
     if not 1.0 <= args.tick_ms <= 1000.0:
         raise ValueError("--tick-ms must be between 1 and 1000")
     db = dbc.load(args.dbc)
-    model = load_model(args.params) if args.params else DrivetrainModel()
+    try:        # what the ECU receives and sends, checked before the bus is opened
+        dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
+    except dbc.DbcError as exc:
+        raise dbc.DbcError(f"DBC file {args.dbc or dbc.DBC_PATH}: {exc}") from None
+    try:
+        model = load_model(args.params) if args.params else DrivetrainModel()
+    except RecursionError:      # json/tomllib on absurdly nested input (ecu.model lets it through)
+        raise ValueError(f"{args.params}: not a valid parameter file: nested too deeply") from None
     store = None
     from_store = False
     if args.store:

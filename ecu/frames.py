@@ -12,7 +12,7 @@ alive counter (invalid, repeated, wrong sequence), decoding, non-finite or out-o
 Alignment: EngineData and IsgData are sent by different nodes, each with its own alive
 counter.  The receiver unwraps each counter into a sequence number (E2E tells how many frames
 were lost in between) and pairs the two streams by sequence: the offset between the streams is
-the one whose pairs have the smallest median timestamp difference (below half a cycle) over at
+the one whose pairs have the smallest mean timestamp difference (below half a cycle) over at
 least MIN_PAIRS pairs — one pair is not enough when arrival jitter approaches half a cycle — and
 is kept until a stream restarts.  A sample is the pair (ω_ICE, ω_ISG, T_ISG) of one cycle,
 stamped with the later frame's timestamp; its interval dt is the sequence step × the DBC cycle
@@ -44,7 +44,9 @@ from dbc import e2e
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 MAX_PENDING = 64
-MIN_PAIRS = 5               # pairs that must agree on the stream offset
+# pairs whose mean timestamp difference decides the stream offset: with ±5 ms uniform jitter
+# on each frame of a 10 ms cycle one pair is a coin toss, the mean of 10 is wrong 3 times in 10⁵
+MIN_PAIRS = 10
 RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
 
 
@@ -234,12 +236,12 @@ class InputDecoder:
                     votes.add(s_i - e_seqs[j])
         best = None
         for off in votes:
-            gaps = sorted(abs(t_i - eng[s_i - off][0]) for s_i, (t_i, _) in isg.items() if s_i - off in eng)
-            if len(gaps) < min(MIN_PAIRS, len(isg), len(eng)) or len(gaps) < 1:
+            diffs = [t_i - eng[s_i - off][0] for s_i, (t_i, _) in isg.items() if s_i - off in eng]
+            if len(diffs) < min(MIN_PAIRS, len(isg), len(eng)) or not diffs:
                 continue
-            median = gaps[len(gaps) // 2]
-            if median < 0.5 * self.cycle_s and (best is None or median < best[0]):
-                best = (median, off)
+            bias = abs(sum(diffs) / len(diffs))     # the mean: jitter averages out (see MIN_PAIRS)
+            if bias < 0.5 * self.cycle_s and (best is None or bias < best[0]):
+                best = (bias, off)
         if best is None:
             return None
         waiting = min(len(isg), len(eng)) < MIN_PAIRS and max(len(isg), len(eng)) < MAX_PENDING // 2
@@ -286,5 +288,6 @@ class InputDecoder:
     def summary(self) -> dict:
         return {"read": self.counts["read"], "accepted": self.counts["accepted"],
                 "ignored": self.counts["ignored"], "unpaired": self.counts["unpaired"],
-                "lost_frames": self.lost_frames, "rejected": dict(self.rejected),
+                "lost_frames": self.lost_frames, "resyncs": self.counts["resync"],
+                "counter_restarts": self.counts["counter_restart"], "rejected": dict(self.rejected),
                 "rejected_total": self.rejected_total}

@@ -1,14 +1,18 @@
 """The ECU's 20 ms tick loop: bus in, estimator, bus out.  The thin I/O edge of the pipeline.
 
 Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumulation):
-1. drain every frame received since the last tick (non-blocking recv, capped per tick);
+1. drain every frame received since the last tick (non-blocking recv, capped per tick; live,
+   at most DRAIN_BUDGET of the period: a backlog is drained over the next ticks);
 2. validate/decode/align them (ecu.frames) and feed the samples in sequence order to the
    pipeline — the estimator runs on the frames' own time base, so a late tick delays results
    but does not change them;
 3. input timeouts (no accepted frame for 3 cycles): fault flag, abort a running start, the
-   estimate is marked invalid and restarts when data returns;
+   estimate is marked invalid and restarts when data returns; the start detector stays armed
+   over a short gap at rest, and re-arms (needs the engine at rest again) when a stream
+   restarts after a longer silence (a sample with `resync`);
 4. send EcuTorqueEstimate every tick, EcuStatus every 100 ms, the result frames after a start;
-5. count an overrun when the work ends after the deadline.
+5. count an overrun when the work ends after the deadline (and apart, as `overruns_starved`,
+   those whose tick used less CPU time than one period: the OS ran something else meanwhile).
 """
 from __future__ import annotations
 
@@ -27,6 +31,7 @@ from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
 from .store import Store
 
 MAX_FRAMES_PER_TICK = 20000
+DRAIN_BUDGET = 0.4          # live: at most this fraction of the tick period spent receiving
 SATURATE_16 = 0xFFFF
 
 
@@ -73,10 +78,16 @@ class EcuService:
         self.timed_out: set[str] = set()
         self.stop_requested = False
         self.tick_cost_s: list[float] = []
+        self.tick_cpu_s: list[float] = []       # CPU time of each tick (this thread)
+        self.overruns_starved = 0                # overruns whose tick needed less CPU than a period
         # run() sets this to the clock of the bus's receive timestamps (time.time for python-can's
         # live interfaces): a frame then counts as received when it arrived, not when the tick
         # drained it, so an input timeout is flagged at the first tick after 3 silent cycles
         self.rx_clock = None
+        # run() also bounds the time a tick spends receiving (a flood, or a backlog after the OS
+        # kept the ECU off the CPU) to this, so that the estimator and the sends still fit
+        self.drain_budget_s = None
+        self.drain_deferred = 0
 
     def _warm_analysis(self) -> None:
         """Run the post-start analysis once on a dummy window (first-call costs off the tick)."""
@@ -157,7 +168,11 @@ class EcuService:
     def tick(self, now: float) -> None:
         decoder = self.decoder
         wall = self.rx_clock() if self.rx_clock is not None else None
-        for _ in range(MAX_FRAMES_PER_TICK):
+        budget_end = time.perf_counter() + self.drain_budget_s if self.drain_budget_s else None
+        for n in range(MAX_FRAMES_PER_TICK):
+            if budget_end is not None and n % 32 == 31 and time.perf_counter() > budget_end:
+                self.drain_deferred += 1        # the rest waits in the socket for the next tick
+                break
             try:
                 msg = self.bus.recv(timeout=0)
             except (can.CanError, OSError, ValueError):
@@ -172,8 +187,11 @@ class EcuService:
                 received = now - (age if 0.0 < age <= self.tick_s else 0.0)
             decoder.accept(msg, received)
         for sample in decoder.pop_samples():
-            if sample.resync:                   # a stream (re)started: the estimate restarts
-                self.pipeline.reset_estimator()
+            if sample.resync:                   # a stream (re)started after a silence: the estimate
+                self.pipeline.reset_estimator()     # restarts, the start detector re-arms at rest
+                aborted = self.pipeline.abort(self.pipeline.last_t or sample.t, "input restarted")
+                if aborted is not None:
+                    self._handle(aborted)
             for event in self.pipeline.feed(sample):
                 self._handle(event)
         late = set(decoder.timed_out(now))
@@ -181,9 +199,10 @@ class EcuService:
             silent = now - decoder.last_rx[name]
             self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t,
                        "silent_ms": round(1e3 * silent, 3)})
-            aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{name} timeout")
-            if aborted is not None:
-                self._handle(aborted)
+            if self.pipeline.in_progress:       # at rest the detector stays armed over a short gap
+                aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{name} timeout")
+                if aborted is not None:
+                    self._handle(aborted)
         if self.timed_out and not late:
             self.emit({"event": "fault_cleared", "t": self.pipeline.last_t})
         if late:
@@ -197,18 +216,23 @@ class EcuService:
             self._send_status()
         self.ticks += 1
 
-    def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time) -> int:
+    def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
+            cpu_clock=time.thread_time) -> int:
         self.rx_clock = rx_clock
+        self.drain_budget_s = DRAIN_BUDGET * self.tick_s
         deadline = clock()
         while not self.stop_requested:
-            start = clock()
+            start, cpu = clock(), cpu_clock()
             self.tick(start)
-            end = clock()
+            end, cpu = clock(), cpu_clock() - cpu
             if len(self.tick_cost_s) < 100000:
                 self.tick_cost_s.append(end - start)
+                self.tick_cpu_s.append(cpu)
             deadline += self.tick_s
             if end > deadline:
                 self.overruns += 1
+                if cpu < self.tick_s:
+                    self.overruns_starved += 1      # its work fitted: the OS ran something else
                 missed = math.floor((end - deadline) / self.tick_s)
                 deadline += missed * self.tick_s     # skip ticks we cannot catch up with
             if self.max_starts is not None and self.reports >= self.max_starts:
@@ -217,9 +241,14 @@ class EcuService:
         return 0
 
     def summary(self) -> dict:
-        costs = sorted(self.tick_cost_s)
-        pct = lambda q: 1e3 * costs[min(len(costs) - 1, int(q * len(costs)))] if costs else None
-        return {"ticks": self.ticks, "overruns": self.overruns, "reports": self.reports,
-                "send_errors": self.send_errors, "recv_errors": self.recv_errors,
-                "tick_ms_p50": pct(0.5), "tick_ms_p99": pct(0.99), "tick_ms_max": pct(1.0),
+        def pct(values, q):
+            values = sorted(values)
+            return 1e3 * values[min(len(values) - 1, int(q * len(values)))] if values else None
+
+        costs, cpu = self.tick_cost_s, self.tick_cpu_s
+        return {"ticks": self.ticks, "overruns": self.overruns, "overruns_starved": self.overruns_starved,
+                "reports": self.reports, "send_errors": self.send_errors, "recv_errors": self.recv_errors,
+                "drain_deferred": self.drain_deferred,
+                "tick_ms_p50": pct(costs, 0.5), "tick_ms_p99": pct(costs, 0.99), "tick_ms_max": pct(costs, 1.0),
+                "tick_cpu_ms_p99": pct(cpu, 0.99), "tick_cpu_ms_max": pct(cpu, 1.0),
                 "frames": self.decoder.summary()}

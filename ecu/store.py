@@ -3,8 +3,10 @@
 Written atomically: a temporary file in the same directory (mode 0600), flushed and fsynced,
 then `os.replace`d over the store and the directory fsynced — a reader (or the ECU after a
 SIGKILL mid-write) sees the old file or the new one, never a half-written one.  Loaded with
-`json` only (no pickle/eval), size-limited; a corrupt store is reported and the ECU falls back
-to its nominal parameters.
+`json` only (no pickle/eval), size-limited, learned values checked against the learner's own
+plausibility bounds; a corrupt store is reported and the ECU falls back to its nominal
+parameters.  A writer killed mid-write leaves only its temporary file, which the next `load()`
+removes (the store has one writer: the ECU that owns it).
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from .learning import LearningBounds
 from .model import DrivetrainModel, ModelError
 
 VERSION = 1
@@ -36,8 +39,17 @@ class Store:
         self.history: list[dict] = []
         self.learned: dict | None = None
 
+    def _remove_stale_temporaries(self) -> None:
+        directory = self.path.parent if str(self.path.parent) else Path(".")
+        try:
+            for tmp in directory.glob(f".{self.path.name}.*.tmp"):
+                tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+
     def load(self) -> dict | None:
         """Read the store; returns the learned parameter dict (or None if the file is absent)."""
+        self._remove_stale_temporaries()
         try:
             size = self.path.stat().st_size
         except FileNotFoundError:
@@ -48,20 +60,29 @@ class Store:
             raise StoreError(f"{self.path}: larger than {MAX_STORE_BYTES} bytes, not loaded")
         try:
             data = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError) as exc:
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise StoreError(f"{self.path}: corrupt store ({exc.__class__.__name__}: {exc})") from None
-        if not isinstance(data, dict) or data.get("version") != VERSION:
+        if not isinstance(data, dict) or type(data.get("version")) is not int or data["version"] != VERSION:
             raise StoreError(f"{self.path}: not a version-{VERSION} ECU store")
         learned, history = data.get("learned"), data.get("history", [])
         if learned is not None:
             if not isinstance(learned, dict) or set(learned) != set(DrivetrainModel.LEARNED):
                 raise StoreError(f"{self.path}: 'learned' must hold exactly {', '.join(DrivetrainModel.LEARNED)}")
+            for name, value in learned.items():
+                if isinstance(value, bool) or not isinstance(value, (int, float)):
+                    raise StoreError(f"{self.path}: learned {name} must be a number, got {value!r:.40}")
             try:
                 DrivetrainModel().with_learned(**learned)
-            except (ModelError, TypeError, ValueError) as exc:
+            except (ModelError, TypeError, ValueError, OverflowError) as exc:
                 raise StoreError(f"{self.path}: invalid learned parameters: {exc}") from None
-        if not isinstance(history, list):
-            raise StoreError(f"{self.path}: 'history' must be a list")
+            bounds = LearningBounds()
+            for name, value in learned.items():
+                lo, hi = getattr(bounds, name)
+                if not lo <= value <= hi:     # what the learner itself would never accept
+                    raise StoreError(f"{self.path}: implausible learned {name} = {value!r} "
+                                     f"(plausible: {lo:g} … {hi:g})")
+        if not isinstance(history, list) or not all(isinstance(h, dict) for h in history):
+            raise StoreError(f"{self.path}: 'history' must be a list of objects")
         self.learned, self.history = learned, history[-MAX_HISTORY:]
         return learned
 
