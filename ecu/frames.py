@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import bisect
 import math
+import statistics
 from collections import Counter
 from dataclasses import dataclass
 
@@ -43,7 +44,8 @@ import dbc
 from dbc import e2e
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
-MAX_PENDING = 64
+MAX_PENDING = 4096           # frames held per input while its partner is awaited (4 s at 1 kHz)
+CYCLE_INTERVALS = 8         # intervals per stream that measure the actual input cycle
 # pairs whose mean timestamp difference decides the stream offset: with ±5 ms uniform jitter
 # on each frame of a 10 ms cycle one pair is a coin toss, the mean of 10 is wrong 3 times in 10⁵
 MIN_PAIRS = 10
@@ -60,6 +62,7 @@ class Sample:
     fuel_injection: bool | None
     seq: int                  # ISG sequence number
     resync: bool = False      # first sample after a (re)start: dt is one cycle by convention
+    cycle: float = 0.0        # s, the input cycle the sequence step stands for
 
 
 @dataclass
@@ -71,6 +74,7 @@ class _Stream:
     seq: int = -1
     last_t: float | None = None        # timestamp of the last accepted frame
     candidate: tuple | None = None     # (counter, t) of a rejected out-of-sequence frame
+    intervals: list = None             # first frame intervals per counter step (cycle measurement)
 
     def reset(self):
         self.counter.reset()
@@ -88,7 +92,13 @@ class InputDecoder:
         self.db = db if db is not None else dbc.load()
         dbc.require_messages(self.db, {dbc.ENGINE_DATA: ("EngineSpeed", "FuelInjection"),
                                        dbc.ISG_DATA: ("IsgSpeed", "IsgTorque")})
-        self.cycle_s = dbc.cycle_time_s(self.db, dbc.ISG_DATA) or 0.01
+        # The DBC's cycle time is the nominal one; the actual cycle is measured from the first
+        # CYCLE_INTERVALS frame intervals of each input (median per counter step) and adopted
+        # when it differs by more than 25 % (a plant at --cycle-ms 1 or 20): the sequence step
+        # then stands for the measured interval.  Samples wait until the cycle is known.
+        self.nominal_cycle_s = dbc.cycle_time_s(self.db, dbc.ISG_DATA) or 0.01
+        self.cycle_s = self.nominal_cycle_s
+        self.cycle_measured = False
         self.streams = {}
         for name in self.INPUTS:
             msg = self.db.get_message_by_name(name)
@@ -192,6 +202,9 @@ class InputDecoder:
         else:
             self.lost_frames += step - 1
             stream.seq += step
+            if not self.cycle_measured and stream.last_t is not None:
+                stream.intervals = (stream.intervals or []) + [(t - stream.last_t) / step]
+                self._measure_cycle()
         stream.last_t = t
         self.last_rx[stream.name] = now
         self.counts["accepted"] += 1
@@ -199,7 +212,18 @@ class InputDecoder:
         pending[stream.seq] = (t, values)
         if len(pending) > MAX_PENDING:
             del pending[min(pending)]
+            self.counts["pending_overflow"] += 1
         return True
+
+    def _measure_cycle(self) -> None:
+        got = [sorted(s.intervals or []) for s in (self._engine, self._isg)]
+        if min(len(g) for g in got) < CYCLE_INTERVALS:
+            return
+        median = statistics.median(got[0] + got[1])
+        self.cycle_measured = True
+        if median > 0 and abs(median / self.nominal_cycle_s - 1.0) > 0.25:
+            self.cycle_s = round(median / 0.0005) * 0.0005 or median     # input cycles are 0.5 ms multiples
+            self.counts["cycle_adopted"] += 1
 
     def _resync_step(self, stream: _Stream, counter: int, previous: int | None, t: float) -> int | None:
         """Sequence step when following a new counter sequence; None: unknown (restart)."""
@@ -249,6 +273,10 @@ class InputDecoder:
 
     def pop_samples(self) -> list[Sample]:
         """Complete samples in sequence order (call after each batch of accepts)."""
+        if not self.cycle_measured:
+            if sum(len(p) for p in self._pending.values()) < 2 * CYCLE_INTERVALS + 8:
+                return []
+            self.cycle_measured = True           # could not be measured (gaps): the nominal one
         eng, isg = self._pending[self._engine.frame_id], self._pending[self._isg.frame_id]
         if self._offset is None:
             self._offset = self._find_offset()
@@ -276,7 +304,8 @@ class InputDecoder:
                               engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM,
                               isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM,
                               isg_torque=float(v_i["IsgTorque"]),
-                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i, resync=self._resync))
+                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i, resync=self._resync,
+                              cycle=self.cycle_s))
             self._resync = False
         return out
 

@@ -87,6 +87,7 @@ class EcuPipeline:
         self.start_id = 0
         self.reports: list[StartReport] = []
         self._initialised = False
+        self._clock = 0.0
         self._flank = 0.0
         self._history = deque(maxlen=256)       # recent samples, for the pre-trigger part
         self._window = None
@@ -113,8 +114,15 @@ class EcuPipeline:
         if not self._initialised:
             self.eskf.reset(sample.engine_speed, sample.isg_speed)
             self._initialised = True
-        cycle = self.cycle_s or sample.dt
-        self.cycle_s = cycle
+            self._clock = sample.t
+        else:
+            # the detector runs on the samples' own clock (sequence × cycle), not on arrival
+            # times, so jitter cannot move a start window by a sample
+            self._clock += sample.dt
+        cycle = sample.cycle or self.cycle_s or sample.dt
+        if cycle != self.cycle_s:
+            self.cycle_s = cycle
+            self.eskf.warm(cycle)
         n = max(1, round(sample.dt / cycle))
         if n > 1:   # lost samples: predict across them, then a normal step over the last cycle
             self.eskf.predict((n - 1) * cycle, sample.isg_torque)
@@ -130,7 +138,7 @@ class EcuPipeline:
         self.last_t = sample.t
         self._record(sample.t, cycle, sample, False)
         was_armed = self.detector.phase == "armed"
-        change = self.detector.update(sample.t, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
+        change = self.detector.update(self._clock, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
                                       sample.fuel_injection)
         torque = self.eskf.damper_torque
         if abs(torque) > 10.0 and self.eskf.valid:

@@ -165,6 +165,16 @@ class EcuService:
             self.emit({"event": "report", **info})
 
     # ---- the tick ----------------------------------------------------------------------
+    def _feed(self, samples) -> None:
+        for sample in samples:
+            if sample.resync:                   # a stream (re)started after a silence: the estimate
+                self.pipeline.reset_estimator()     # restarts, the start detector re-arms at rest
+                aborted = self.pipeline.abort(self.pipeline.last_t or sample.t, "input restarted")
+                if aborted is not None:
+                    self._handle(aborted)
+            for event in self.pipeline.feed(sample):
+                self._handle(event)
+
     def tick(self, now: float) -> None:
         decoder = self.decoder
         wall = self.rx_clock() if self.rx_clock is not None else None
@@ -186,14 +196,9 @@ class EcuService:
                 age = wall - msg.timestamp
                 received = now - (age if 0.0 < age <= self.tick_s else 0.0)
             decoder.accept(msg, received)
-        for sample in decoder.pop_samples():
-            if sample.resync:                   # a stream (re)started after a silence: the estimate
-                self.pipeline.reset_estimator()     # restarts, the start detector re-arms at rest
-                aborted = self.pipeline.abort(self.pipeline.last_t or sample.t, "input restarted")
-                if aborted is not None:
-                    self._handle(aborted)
-            for event in self.pipeline.feed(sample):
-                self._handle(event)
+            if n % 64 == 63:                    # a backlog (a stalled tick) is fed as it drains, so
+                self._feed(decoder.pop_samples())   # the pending frames stay few and none is lost
+        self._feed(decoder.pop_samples())
         late = set(decoder.timed_out(now))
         for name in sorted(late - self.timed_out):
             silent = now - decoder.last_rx[name]

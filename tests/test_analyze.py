@@ -239,9 +239,10 @@ def test_a_log_at_another_cycle_than_the_dbc_is_reported(tmp_path):
     log = tmp_path / "c20.log"
     subprocess.run([sys.executable, "-m", "plant", "--log", str(log), "--starts", "1", "--cycle-ms", "20", *SHORT],
                    cwd=ROOT, env=ENV, check=True, capture_output=True, timeout=60)
-    _, _, err, res = analyze(tmp_path, log)
-    assert "the input frames come every 20 ms, the DBC's cycle time is 10 ms" in err
-    rc, _, _, mapped = analyze(tmp_path, log, "--unit", "motor_torque=Nm")    # the measured period
+    rc, _, err, res = analyze(tmp_path, log)
+    assert "the input frames come every 20 ms, the DBC's cycle time is 10 ms: the ECU measured" in err
+    assert rc == 0 and res["starts"][0]["resonance_frequency_hz"] == pytest.approx(14.6, rel=0.05)
+    rc, _, _, mapped = analyze(tmp_path, log, "--unit", "motor_torque=Nm")    # the generic path agrees
     assert rc == 0 and mapped["inputs"]["cycle_s"] == 0.02
     assert mapped["starts"][0]["resonance_frequency_hz"] == pytest.approx(14.6, rel=0.05)
 

@@ -94,11 +94,10 @@ class Analyzer:
         if not self.contract:
             self._mapped(cols)
         elif (period := _period(cols[self.roles["motor_torque"].message.name][0])) and \
-                abs(period / self.pipe.cycle_s - 1) > 0.25:
+                abs(period / self.service.decoder.nominal_cycle_s - 1) > 0.25:
             self.warnings.append(f"{source}: the input frames come every {1e3 * period:g} ms, the DBC's cycle "
-                                 f"time is {1e3 * self.pipe.cycle_s:g} ms: the ECU takes dt from the DBC, so its "
-                                 f"results do not hold for this log (--unit ROLE=UNIT analyses it with the "
-                                 f"measured period)")
+                                 f"time is {1e3 * self.service.decoder.nominal_cycle_s:g} ms: the ECU measured "
+                                 f"the cycle and used {1e3 * self.service.decoder.cycle_s:g} ms")
         self._aborted(self.pipe.abort(self.pipe.last_t or 0.0, "the log ended during the start"))
         truth = self.roles.get("damper_torque_true")
         ts, vals = cols[truth.message.name] if truth else (None, {})
@@ -121,7 +120,7 @@ class Analyzer:
     def _service(self, chunks, progress) -> None:
         from ecu.service import EcuService
         bus = _ReplayBus()
-        svc = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
+        svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
         t0, k, idle = None, 0, 0
         tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it
         for chunk in chunks:
