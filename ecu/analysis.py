@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -214,12 +214,24 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
     learning = learn(window, model, config)
     if learning.ice_method == "none" and res.reason is None and estimate_ok:
         learning = _ice_from_peak(learning, res.frequency_hz, config)
+    fn = learning.natural_frequency_hz
+    if learning.accepted and not (config.f_min_hz / 1.15 <= fn <= f_max * 1.15):
+        # the identified mode lies outside the search range: a peak inside it is a forced
+        # response (where the 2nd order passes), not the drivetrain's resonance; and a mode
+        # near the sample-rate limit is not identified reliably either
+        if res.reason is None:
+            why = (f"the identified drivetrain mode ({fn:.2f} Hz) lies outside the search range "
+                   f"{config.f_min_hz:g}-{f_max:g} Hz: the peak at {res.frequency_hz:.2f} Hz is a forced response")
+            reasons.append(f"no resonance: {why}")
+            res = cwt.Resonance(math.nan, math.nan, math.nan, (math.nan, math.nan), math.nan,
+                                (math.nan, math.nan), res.peak_bin_hz, res.grid_hz, why)
+        if fn > 0.74 * fs / 2:
+            learning = replace(learning, accepted=False,
+                               reason=f"the identified mode ({fn:.2f} Hz) is too close to the sample-rate limit")
+    elif learning.accepted and res.reason is None and estimate_ok and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
+        learning = replace(learning, accepted=False, reason=f"natural frequency {fn:.2f} Hz inconsistent with "
+                                                            f"the resonance at {res.frequency_hz:.2f} Hz")
     fn, zeta = learning.natural_frequency_hz, learning.damping_ratio
-    if learning.accepted and res.reason is None and estimate_ok and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
-        learning = LearningResult(False, f"natural frequency {fn:.2f} Hz inconsistent with the resonance at "
-                                         f"{res.frequency_hz:.2f} Hz", **{k: getattr(learning, k) for k in (
-                                             "keq", "gear_ratio", "inertia_isg", "inertia_ice", "natural_frequency_hz",
-                                             "damping_ratio", "std_errors", "rows_isg", "rows_ice", "condition")})
     if not learning.accepted:
         reasons.append(f"learning rejected: {learning.reason}")
         fn, zeta = math.nan, math.nan

@@ -167,6 +167,8 @@ def load_params(path: str | Path) -> PlantParams:
         raise ParamsError(f"{path}: not UTF-8 text") from None
     try:
         data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except RecursionError:
+        raise ParamsError(f"{path}: nested too deeply") from None
     except (json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
         raise ParamsError(f"{path}: not valid {'TOML' if path.suffix == '.toml' else 'JSON'}: {exc}") from None
     return params_from_dict(data, source=str(path))

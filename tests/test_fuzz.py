@@ -212,10 +212,6 @@ def test_binary_junk_file_is_read_at_speed(tmp_path):
     assert seconds < 1.0
 
 
-@pytest.mark.xfail(strict=False, raises=OverflowError, reason=(
-    "tools.logs._read_pycan: python-can's ASC reader returns a 33-bit ID for '111111100'; "
-    "np.asarray(..., uint32) raises OverflowError, which escapes as itself, not as LogError "
-    "(also from a .trc; tools.decode still ends with one 'error: unexpected OverflowError' line; found by FUZZ_EXAMPLES=1500)"))
 def test_asc_with_an_id_beyond_29_bits_is_a_log_error(seeds, tmp_path):
     text = seeds[".asc"].decode()
     line = next(x for x in text.splitlines() if " 100 " in x)
@@ -233,10 +229,6 @@ def blf_with(seed_blf: bytes, objects: bytes) -> bytes:
     return seed_blf[:header_size] + struct.pack("<4sHHLL", b"LOBJ", 16, 1, 16 + len(body), 10) + body
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "python-can's BLFReader._parse_data loops forever on an object of size 0 with an unknown header "
-    "version (pos = next_pos = pos), logging a warning each turn: a 200-byte file hangs tools.decode "
-    "(found by FUZZ_EXAMPLES=1500; under pytest the captured warnings grew to 24 GB)"))
 def test_blf_object_of_size_zero_does_not_hang(seeds, tmp_path):
     import struct
 
@@ -354,12 +346,7 @@ def blf_bomb(seed_blf: bytes, inflated: int) -> bytes:
                                          str(ROOT.parent / "shared" / "corpus" / "opendbc" / "test.dbc"), "--out", "{out}"], b""),
     ("analyze: 2 MiB of binary junk on stdin", ["tools.analyze", "-", "-q"], JUNK),
     pytest.param("decode: a 0.3 MB BLF that inflates to 256 MiB", ["tools.decode", "{bomb}", "--dbc", str(dbc.DBC_PATH),
-                                                                   "--out", "{out}"], b"",
-                 marks=pytest.mark.xfail(strict=False, reason=(
-                     "python-can's BLFReader inflates a LOG_CONTAINER in one zlib call, whatever its size, "
-                     "and tools.logs hands it the file as is: peak RSS about 2 x the inflated size "
-                     "(1.07 GB for a 0.5 MB file inflating to 512 MiB); tools.logs could check the "
-                     "containers' declared sizes (writers use 128 KiB) before python-can reads them"))),
+                                                                   "--out", "{out}"], b""),
 ])
 def test_cli_processes_on_junk(seeds, tmp_path, name, args, stdin):
     if "analyze" in name and analyze is None:

@@ -593,8 +593,6 @@ def test_bad_parameter_files_for_the_plant(capsys, tmp_path):
     assert not (tmp_path / "never.log").exists()
 
 
-@pytest.mark.xfail(strict=True, raises=RecursionError, reason=(
-    "plant.params.load_params lets json's RecursionError through: a traceback, not an error line"))
 def test_deeply_nested_parameter_file_for_the_plant(capsys, tmp_path):
     from plant.__main__ import main
 
@@ -696,11 +694,7 @@ def test_failed_starts_give_no_result_and_a_reason(tmp_path, name, scenario, rea
 
 @pytest.mark.parametrize("name,drivetrain", [
     ("mode below the range (4.6 Hz)", {"K23_stage1": 140.9602, "K23_stage2": 160.0}),
-    pytest.param("mode above the range (45 Hz)", {"K23_stage1": 14096.0, "K23_stage2": 16000.0},
-                 marks=pytest.mark.xfail(strict=True, reason=(
-                     "ecu.analysis takes the forced response where the 2nd engine order passes 14 Hz "
-                     "for a resonance and reports 14.3 Hz for a 45 Hz drivetrain (order tracking, "
-                     "AnalysisConfig.excitation_order=2, rejects it)"))),
+    ("mode above the range (45 Hz)", {"K23_stage1": 14096.0, "K23_stage2": 16000.0}),
 ])
 def test_no_resonance_in_range_is_never_a_made_up_frequency(tmp_path, name, drivetrain):
     from plant.model import drivetrain_mode

@@ -498,6 +498,14 @@ def _message_kind(m) -> int:
 
 def _open_pycan(path: Path):
     import can
+
+    if path.suffix.lower() == ".blf":
+        from .blfcheck import check_blf
+
+        try:
+            check_blf(path)
+        except (OSError, ValueError) as exc:
+            raise LogError(path, str(exc)) from None
     try:
         return can.LogReader(str(path))
     except Exception as exc:  # noqa: BLE001
@@ -511,6 +519,8 @@ def _read_pycan(path: Path, size: int, warnings: list[str]) -> Iterator[FrameChu
     ts_a, id_a, ext_a, dlc_a, data_a, kind_a = (c.append for c in cols)
     try:
         for m in reader:
+            if not 0 <= m.arbitration_id <= 0x1FFFFFFF:
+                raise ValueError(f"arbitration ID 0x{m.arbitration_id:X} beyond 29 bits")
             kind, payload = _message_kind(m), bytes(m.data or b"")
             if len(payload) > 8:
                 longs[len(cols[0])] = payload
