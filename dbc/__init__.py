@@ -88,9 +88,14 @@ def _one_line(exc: BaseException) -> str:
     return text if len(text) <= 300 else text[:297] + "..."
 
 
+MAX_DBC_BYTES = 32 << 20       # the largest public DBCs are a few MB
+
+
 def _load_file(path: Path, strict: bool) -> cantools.database.can.Database:
     if not path.is_file():
         raise DbcError(f"DBC file {path}: not found")
+    if path.stat().st_size > MAX_DBC_BYTES:
+        raise DbcError(f"DBC file {path}: larger than {MAX_DBC_BYTES >> 20} MiB, not loaded")
     try:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=strict)
     except (OSError, UnicodeError, cantools.database.UnsupportedDatabaseFormatError,

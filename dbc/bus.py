@@ -52,7 +52,29 @@ def open_bus(namespace: argparse.Namespace, **kwargs):
     except Exception as exc:
         raise BusError(f"cannot open the CAN bus: {exc}") from None
     _enlarge_udp_buffer(bus)
+    only_configured_group(bus)
     return bus
+
+
+def only_configured_group(bus) -> None:
+    """udp_multicast: hear only the configured group, not every group joined on the host.
+
+    python-can binds the socket to the wildcard address, and Linux delivers to it the datagrams
+    of every multicast group that any socket on the host has joined unless IPV6_MULTICAST_ALL
+    (IP_MULTICAST_ALL for IPv4) is cleared: an ECU would otherwise act on a plant's frames sent
+    to another group, and concurrent test runs would hear each other.
+    """
+    import sys
+
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None or not sys.platform.startswith("linux"):
+        return
+    level, option = ((socket.IPPROTO_IPV6, getattr(socket, "IPV6_MULTICAST_ALL", 29))
+                     if sock.family == socket.AF_INET6 else (socket.IPPROTO_IP, getattr(socket, "IP_MULTICAST_ALL", 49)))
+    try:
+        sock.setsockopt(level, option, 0)
+    except OSError:
+        pass
 
 
 def _enlarge_udp_buffer(bus) -> None:

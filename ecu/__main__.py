@@ -36,27 +36,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def only_configured_group(bus) -> None:
-    """udp_multicast: hear only the configured group, not every group joined on the host.
-
-    python-can binds the socket to the wildcard address, and Linux delivers to it the
-    datagrams of every multicast group that any socket on the host has joined unless
-    IPV6_MULTICAST_ALL (IP_MULTICAST_ALL for IPv4) is cleared: without this the ECU would act
-    on a plant's frames sent to another group.  (Belongs in dbc.bus.open_bus.)
-    """
-    import socket
-
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
-    if sock is None or not sys.platform.startswith("linux"):
-        return
-    level, option = ((socket.IPPROTO_IPV6, getattr(socket, "IPV6_MULTICAST_ALL", 29))
-                     if sock.family == socket.AF_INET6 else (socket.IPPROTO_IP, getattr(socket, "IP_MULTICAST_ALL", 49)))
-    try:
-        sock.setsockopt(level, option, 0)
-    except OSError:
-        pass
-
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -109,7 +88,6 @@ def run(args) -> int:
     pipeline = EcuPipeline(model=model, learn=not args.no_learn,
                            analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
     bus = open_bus(args)
-    only_configured_group(bus)
     service = EcuService(bus, pipeline, db=db, store=store, max_starts=args.max_starts,
                          tick_s=args.tick_ms / 1000.0)
 
