@@ -88,14 +88,16 @@ def errors(result: StartResult, params: PlantParams) -> dict:
     red = reduce_to_2dof(params.drivetrain)
     mode = drivetrain_mode(params.drivetrain)
     pct = lambda v, t: 100.0 * (v / t - 1.0) if (v is not None and math.isfinite(v)) else math.nan
+    # a rejected learning result is not used by the ECU (it keeps the previous set): no error
+    learned = (lambda name, t: pct(getattr(lr, name), t)) if lr.accepted else (lambda name, t: math.nan)
     return {
         "resonance_vs_true_torque": pct(a.resonance.frequency_hz, result.true_resonance.frequency_hz),
         "paper_rule_vs_true_torque": pct(a.resonance.paper_frequency_hz, result.true_resonance.frequency_hz),
         "resonance_vs_eigen": pct(a.resonance.frequency_hz, mode.natural_frequency_hz),
         "natural_vs_eigen": pct(a.natural_frequency_hz, mode.natural_frequency_hz),
         "damping_vs_eigen": pct(a.damping_ratio, mode.damping_ratio),
-        "keq": pct(lr.keq, red.keq), "inertia_isg": pct(lr.inertia_isg, red.inertia_isg),
-        "gear_ratio": pct(lr.gear_ratio, red.gear_ratio), "inertia_ice": pct(lr.inertia_ice, red.inertia_ice),
+        "keq": learned("keq", red.keq), "inertia_isg": learned("inertia_isg", red.inertia_isg),
+        "gear_ratio": learned("gear_ratio", red.gear_ratio), "inertia_ice": learned("inertia_ice", red.inertia_ice),
         "rmse_nm": result.rmse, "rmse_pct_of_peak": 100.0 * result.rmse / result.peak,
         "accepted": lr.accepted,
     }
