@@ -31,7 +31,7 @@ def _met(value, limit):
 
 def summary_rows(results, default):
     """(quantity, truth, ours mean | max, target, paper, verdict) rows."""
-    rows = [("quantity", "truth", "ours: mean | max (n)", "target", "paper", "")]
+    rows = [("quantity", "truth", "ours: mean / max (n)", "target", "paper", "verdict")]
     for key, label, truth, lim_mean, lim_max, paper, runs in (
             ("resonance_vs_true_torque", "resonance frequency, 100 Hz, clean", "true-torque CWT peak", 0.5, 1.0, "–", "clean_100"),
             ("resonance_vs_true_torque", "resonance frequency, 100 Hz, noisy", "true-torque CWT peak", 0.5, 1.0, "–", "noisy_100"),
@@ -57,7 +57,7 @@ def summary_rows(results, default):
                                _met(mx, lim_max) if lim_max else None) if v]
         suffix = "" if key.startswith("rmse") or key == "damping_vs_eigen" else " %"
         unit = "%" if key.startswith("rmse") else ""
-        rows.append((label, truth, f"{_f(mean)} | {_f(mx)}{suffix}{unit} ({n}/{total})",
+        rows.append((label, truth, f"{_f(mean)} / {_f(mx)}{suffix}{unit} ({n}/{total})",
                      (f"≤ {lim_mean}" + (f" mean, ≤ {lim_max} max" if lim_max else "")) if lim_mean else "–",
                      paper, ", ".join(verdict)))
     lr = default["learning"]
