@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -22,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tools.procs import Proc, bus_args, unique_group  # noqa: E402
+from tools.procs import BusCollector, Proc, bus_args, unique_group  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "corpus"
 
@@ -36,34 +35,6 @@ needs_bus = pytest.mark.skipif(not multicast_allowed(),
                                       "(make test) or with CAN_ALLOW_MULTICAST=1")
 
 
-class Collector(threading.Thread):
-    """Receives and decodes every frame on the bus: frames[name] = [(timestamp, signals)]."""
-
-    def __init__(self, bus, db):
-        super().__init__(daemon=True)
-        self.bus, self.db = bus, db
-        self.frames: dict[str, list] = {}
-        self.raw: list = []
-        self._halt = threading.Event()
-
-    def run(self):
-        while not self._halt.is_set():
-            msg = self.bus.recv(timeout=0.05)
-            if msg is None:
-                continue
-            self.raw.append(msg)
-            try:
-                m = self.db.get_message_by_frame_id(msg.arbitration_id)
-                values = m.decode(msg.data, decode_choices=False)
-            except Exception:
-                continue
-            self.frames.setdefault(m.name, []).append((msg.timestamp, values))
-
-    def stop(self):
-        self._halt.set()
-        self.join(timeout=2)
-
-
 class Live:
     def __init__(self, group: str):
         import dbc
@@ -72,7 +43,7 @@ class Live:
         self.group = group
         self.db = dbc.load()
         self.bus = open_bus(argparse.Namespace(interface="udp_multicast", channel=group))
-        self.collector = Collector(self.bus, self.db)
+        self.collector = BusCollector(self.bus, self.db)
         self.collector.start()
         self.procs: list[Proc] = []
 

@@ -526,22 +526,9 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    args = _parse_args(argv)
-    try:
-        return run(args)
-    except (LogError, UsageError) as exc:
-        if args.debug:
-            raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("error: interrupted", file=sys.stderr)
-        return 130
-    except Exception as exc:  # noqa: BLE001 - one line, never a traceback without --debug
-        if args.debug:
-            raise
-        print(f"error: unexpected {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
+    from tools.cli import run_main
+
+    return run_main(run, _parse_args(argv), (LogError, UsageError))
 
 
 if __name__ == "__main__":

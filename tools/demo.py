@@ -16,12 +16,11 @@ import json
 import math
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 
-from tools.procs import Proc, ROOT, bus_args, unique_group
+from tools.procs import ROOT, BusCollector, Proc, bus_args, unique_group
 
 
 def _describe(plant_params: str | None) -> dict:
@@ -32,37 +31,22 @@ def _describe(plant_params: str | None) -> dict:
     return json.loads(out.stdout)
 
 
-class Listener(threading.Thread):
-    """Collects decoded frames from the bus: (timestamp, message name, signals)."""
+class Listener:
+    """A python-can bus on the demo's group with a BusCollector decoding every frame."""
 
     def __init__(self, interface: str, channel: str):
-        super().__init__(daemon=True)
-        import can
-
         import dbc
         from dbc.bus import open_bus
 
-        self.db = dbc.load()
         self.bus = open_bus(argparse.Namespace(interface=interface, channel=channel))
-        self.frames: dict[str, list] = {}
-        self.stop_flag = False
-        self._can = can
+        self.collector = BusCollector(self.bus, dbc.load())
+        self.frames = self.collector.frames
 
-    def run(self):
-        while not self.stop_flag:
-            msg = self.bus.recv(timeout=0.1)
-            if msg is None or msg.is_error_frame:
-                continue
-            try:
-                m = self.db.get_message_by_frame_id(msg.arbitration_id)
-                values = m.decode(msg.data, decode_choices=False)
-            except Exception:
-                continue
-            self.frames.setdefault(m.name, []).append((msg.timestamp, values))
+    def start(self):
+        self.collector.start()
 
     def close(self):
-        self.stop_flag = True
-        self.join(timeout=2)
+        self.collector.stop()
         self.bus.shutdown()
 
 

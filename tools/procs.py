@@ -110,3 +110,33 @@ class Proc:
 
 def bus_args(interface: str, channel: str) -> list[str]:
     return ["-i", interface, "-c", channel]
+
+
+class BusCollector(threading.Thread):
+    """Receives and decodes every frame on a bus: frames[name] = [(timestamp, signals)]."""
+
+    def __init__(self, bus, db):
+        super().__init__(daemon=True)
+        self.bus, self.db = bus, db
+        self.frames: dict[str, list] = {}
+        self.raw: list = []
+        self._halt = threading.Event()
+
+    def run(self):
+        while not self._halt.is_set():
+            msg = self.bus.recv(timeout=0.05)
+            if msg is None:
+                continue
+            self.raw.append(msg)
+            if msg.is_error_frame:
+                continue
+            try:
+                m = self.db.get_message_by_frame_id(msg.arbitration_id)
+                values = m.decode(msg.data, decode_choices=False)
+            except Exception:
+                continue
+            self.frames.setdefault(m.name, []).append((msg.timestamp, values))
+
+    def stop(self):
+        self._halt.set()
+        self.join(timeout=2)
