@@ -211,3 +211,8 @@ class EcuPipeline:
     @property
     def in_progress(self) -> bool:
         return self.detector.in_progress
+
+    @property
+    def estimating(self) -> bool:
+        """The ESKF runs on current data (False until the first sample and after a timeout)."""
+        return self._initialised

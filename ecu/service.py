@@ -213,7 +213,7 @@ class EcuService:
         if late:
             self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
         self.timed_out = late
-        valid = 0 if self.timed_out or not self.pipeline._initialised else 1
+        valid = 0 if self.timed_out or not self.pipeline.estimating else 1
         self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
                                              "DisturbanceEst": self.pipeline.eskf.disturbance,
                                              "EstimateValid": valid})
