@@ -70,8 +70,8 @@ class Proc:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                raise TimeoutError(f"{self.name}: no {kind!r} event within {timeout:.0f} s; "
-                                   f"stderr: {self.stderr()[-2000:]}")
+                raise TimeoutError(f"{self.name}: no {kind!r} event within {timeout:.0f} s; last events: "
+                                   f"{self.events[-6:]}; stderr: {self.stderr()[-2000:]}")
             try:
                 event = self.lines.get(timeout=min(left, 0.2))
             except queue.Empty:
