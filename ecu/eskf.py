@@ -243,13 +243,13 @@ class Eskf:
         if abs(torque) <= self.tuning.torque_limit_nm:
             self.saturated = max(0, self.saturated - 1)
             return
-        lo, hi = -math.inf, math.inf
+        lo = -math.inf
         target = math.copysign(self.tuning.torque_limit_nm, torque)
         for a, b, slope, offset in self._segments:
             if slope > 0:
                 th = (target - offset) / slope
                 if a <= th <= b:
-                    lo = hi = th
+                    lo = th
         if math.isfinite(lo):
             self.x[2] = lo
         self.saturated = 50

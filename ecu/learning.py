@@ -145,7 +145,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     j = 1.0 / g[0]
     gamma, delta = (g[3] * j, g[4] * j) if damping else (0.0, 0.0)
     theta = np.array([j, g[1] * j, g[2] * j, g[len(cols)] * j, gamma, delta])
-    keq, ratio = g[1] ** 2 / (g[0] * g[2]), g[1] / g[2]
+    keq = g[1] ** 2 / (g[0] * g[2])
     z = np.zeros(len(g) - 3)
     std = {
         "inertia_isg": _std(np.r_[-1.0 / g[0] ** 2, 0.0, 0.0, z], cov),

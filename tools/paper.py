@@ -19,14 +19,13 @@ from pathlib import Path
 import numpy as np
 
 from ecu.analysis import AnalysisConfig
-from plant.model import critical_speeds_rpm, drivetrain_mode, natural_frequencies, reduce_to_2dof
+from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import PlantParams
 from plant.simulate import Disturbances
 from tools import experiments as ex
 
 NOISE = Disturbances(speed_noise_rpm=0.5, isg_disturbance_nm=2.0)   # our Fig. 11 analogue (edge jitter)
 PARAMS = ("keq", "inertia_isg", "gear_ratio", "inertia_ice")
-PAPER_ACCURACY = {"keq": 3.06, "inertia_isg": 1.37, "gear_ratio": 0.05, "inertia_ice": 7.15}
 
 
 def _case(args):
@@ -41,14 +40,6 @@ def _case(args):
     if len(res) > 1:
         out["rmse_second_pct"] = 100.0 * res[1].rmse / res[1].peak
     return out
-
-
-def _stats(rows, key):
-    v = np.array([r.get(key, math.nan) for r in rows], float)
-    v = v[np.isfinite(v)]
-    if v.size == 0:
-        return math.nan, math.nan, 0
-    return float(np.mean(np.abs(v))), float(np.max(np.abs(v))), int(v.size)
 
 
 def sweep(drivetrains, seeds, cycle_s, noisy, workers=2):
