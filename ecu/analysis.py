@@ -50,6 +50,14 @@ class Window:
     fired: np.ndarray             # bool: fuel injection on / engine fired
     filled: np.ndarray            # bool
     valid: np.ndarray | None = None   # bool: the ESKF estimate was trustworthy (not saturated)
+    filled_engine: np.ndarray | None = None   # bool: the engine speed is an estimate (None: = filled)
+    filled_isg: np.ndarray | None = None      # bool: the ISG speed and torque are estimates
+
+    def lost(self) -> tuple[np.ndarray, np.ndarray]:
+        """(engine channel lost, ISG channel lost) per sample."""
+        f = np.asarray(self.filled, bool)
+        return (f if self.filled_engine is None else np.asarray(self.filled_engine, bool),
+                f if self.filled_isg is None else np.asarray(self.filled_isg, bool))
 
 
 @dataclass(frozen=True)
@@ -78,7 +86,7 @@ def _block_any(x: np.ndarray, d: int) -> np.ndarray:
 
 
 def _rows(mask: np.ndarray) -> np.ndarray:
-    """Kernel rows k = 1…n−2 valid where samples k−1, k, k+1 all are."""
+    """Kernel rows k = 1…n−2 where samples k−1, k, k+1 all are in mask (the kernel's support)."""
     return mask[:-2] & mask[1:-1] & mask[2:]
 
 
@@ -87,8 +95,14 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     d = max(1, round(config.learn_interval_s / window.ts))
     ts = window.ts * d
     m_e, m_i, u = (_block_mean(v, d) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
-    fired, filled = _block_any(window.fired, d), _block_any(window.filled, d)
-    unfired = ~fired & ~filled
+    fired = _block_any(window.fired, d)
+    lost_e, lost_i = (_block_any(v, d) for v in window.lost())
+    lost = lost_e | lost_i
+    unfired = ~fired
+    # data a kernel row k needs: the ISG speed and torque at k and k+1 (the differenced speed and
+    # ū); a lost engine speed only offsets later angles (learning.step_columns)
+    has_isg = ~lost_i[1:-1] & ~lost_i[2:]
+    has_both = has_isg & ~lost_e[1:-1] & ~lost_e[2:]
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
     # Rows on the driving flank in either damper stage, chosen from the shaft torque the ISG
     # side implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
@@ -108,7 +122,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         stage1 = unfired & (load > config.stage1_min_nm) & (load < t_b / config.stage2_margin)
         k1, k2 = model.damper_stiffness_stage1, model.damper_stiffness_stage2
         rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
-        r2, r1 = _rows(stage2), _rows(stage1)
+        r2, r1 = _rows(stage2) & has_isg, _rows(stage1) & has_isg
         rows_isg = r1 | r2
         weight = np.where(r1, rho, 1.0)
         if previous is not None and np.array_equal(rows_isg, previous):
@@ -117,8 +131,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         if rows_isg.sum() < bounds.min_rows:
             return LearningResult(False, f"too few loaded samples while cranking "
                                          f"(stage 2: {int(r2.sum())}, stage 1: {int(r1.sum())})")
-        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg, damping=config.fit_damping,
-                                              stiffness_weight=weight)
+        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg & (has_both if config.fit_damping else True),
+                                              damping=config.fit_damping, stiffness_weight=weight, lost=lost)
         j_isg, alpha, beta = th[0], th[1], th[2]
         if not (alpha > 0 and beta > 0 and j_isg > 0):
             return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
@@ -126,7 +140,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         ratio, keq_est = alpha / beta, alpha * alpha / beta
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:
-        gamma = fit_chain_damping(ts, m_e, m_i, u, th, r2 if r2.sum() >= bounds.min_rows else rows_isg) \
+        gamma = fit_chain_damping(ts, m_e, m_i, u, th, (r2 if r2.sum() >= bounds.min_rows else rows_isg) & has_both) \
             / (alpha / beta)
         delta = gamma / (alpha / beta)
     ratio, keq = alpha / beta, alpha * alpha / beta
@@ -135,7 +149,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # unknowns: use the most orders the rows support (50 Hz: 11 rows → orders 2 and 4)
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
-    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
+    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi)) & has_both
     orders = tuple(config.compression_orders)
     while len(orders) > 1 and rows_ice.sum() < 3 + 2 * len(orders) + 4:
         orders = orders[:-1]

@@ -185,7 +185,8 @@ class Eskf:
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
 
     def step(self, ts: float, isg_torque: float, engine_speed: float, isg_speed: float) -> None:
-        """Predict over ts with the interval's mean ISG torque, then update with the speeds."""
+        """Predict over ts with the interval's mean ISG torque, then update with the speeds; a
+        NaN speed (its frame lost) is left out of the update."""
         u = np.array((isg_torque, 1.0))
         seg0 = self.segment(self.x[2])
         s, p = self._predict(ts, u, 1)
@@ -195,22 +196,44 @@ class Eskf:
         p[4:, :] /= ts
         p[:, 4:] /= ts
         self.x_prior = s
-        hm = self.H
-        self.y = np.array((engine_speed, isg_speed)) - hm @ s
-        sm = hm @ p @ hm.T + self.R
-        a, b, c, d = sm[0, 0], sm[0, 1], sm[1, 0], sm[1, 1]
-        det = a * d - b * c
-        s_inv = np.array(((d, -b), (-c, a))) / det      # closed-form 2×2 inverse (half the step's
-        k = p @ hm.T @ s_inv                            # time went to np.linalg.solve); K = P Hᵀ S⁻¹
+        z = np.array((engine_speed, isg_speed))
+        seen = np.isfinite(z)
+        if seen.all():
+            hm, r = self.H, self.R
+            self.y = z - hm @ s
+            sm = hm @ p @ hm.T + r
+            a, b, c, d = sm[0, 0], sm[0, 1], sm[1, 0], sm[1, 1]
+            s_inv = np.array(((d, -b), (-c, a))) / (a * d - b * c)   # closed-form 2×2 inverse (half
+            # the step's time went to np.linalg.solve)
+        elif seen.any():            # one speed lost: update with the other (scalar innovation)
+            hm, r = self.H[seen], self.R[np.ix_(seen, seen)]
+            self.y = z[seen] - hm @ s
+            s_inv = 1.0 / (hm @ p @ hm.T + r)
+        else:                       # nothing measured: the prediction stands
+            self.x_post = s
+            self.x = s[:4].copy()
+            self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
+            self._prev_isg_speed = None
+            return
+        k = p @ hm.T @ s_inv                            # K = P Hᵀ S⁻¹
         self.nis = float(self.y @ s_inv @ self.y)
         s = s + k @ self.y
         ikh = np.eye(6) - k @ hm
-        p = ikh @ p @ ikh.T + k @ self.R @ k.T          # Joseph form
+        p = ikh @ p @ ikh.T + k @ r @ k.T               # Joseph form
         self.x_post = s
         self.x = s[:4].copy()
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         self._limit_twist()
-        self._anchor_in_gap(ts, isg_torque, isg_speed)
+        if seen[1] and math.isfinite(isg_torque):
+            self._anchor_in_gap(ts, isg_torque, isg_speed)
+        else:
+            self._prev_isg_speed = None
+
+    @property
+    def mean_speeds(self) -> tuple[float, float]:
+        """Posterior mean speeds over the last interval (ω̄_ICE, ω̄_ISG), rad/s: the estimate of a
+        lost speed."""
+        return float(self.x_post[4]), float(self.x_post[5])
 
     def _anchor_in_gap(self, ts: float, isg_torque: float, isg_speed: float) -> None:
         """Inside the backlash gap the chain torque does not depend on θ, so no innovation can move

@@ -18,7 +18,8 @@ is kept until a stream restarts.  A sample is the pair (ω_ICE, ω_ISG, T_ISG) o
 stamped with the later frame's timestamp; its interval dt is the sequence step × the DBC cycle
 time.  So arrival jitter, reordering within the hold-back and late ticks change nothing, and
 lost frames give dt = n·cycle.  Samples leave in sequence order; a slot whose partner never
-comes is dropped once a later slot of the same stream is complete.
+comes leaves as a partial sample (the missing channel NaN, counted `unpaired`) once a later
+frame of the partner's stream is there.
 
 A rejected frame never changes the receiver's state: a frame that fails the range check after
 passing the counter check gives its counter back (the sender's next frame is then "one lost",
@@ -283,29 +284,36 @@ class InputDecoder:
             if self._offset is None:
                 return []
         out = []
-        for s_i in sorted(isg):
+        # walk the slots of both streams in sequence order (ISG sequence numbers); a slot whose
+        # partner frame is lost for good (a later frame of the partner's stream is there) leaves
+        # as a partial sample: the missing channel is NaN, the estimator and the learning treat
+        # it as unknown rather than dropping the half that arrived
+        slots = sorted(set(isg) | {s_e + self._offset for s_e in eng})
+        for s_i in slots:
             s_e = s_i - self._offset
-            if s_e not in eng:
-                # partner lost for good once a later engine frame is there
-                if eng and max(eng) > s_e:
-                    del isg[s_i]
-                    self.counts["unpaired"] += 1
-                    continue
-                break
-            t_i, v_i = isg.pop(s_i)
-            t_e, v_e = eng.pop(s_e)
-            for old in [s for s in eng if s < s_e]:
-                del eng[old]
+            have_i, have_e = s_i in isg, s_e in eng
+            if self._last_sample_seq is not None and s_i <= self._last_sample_seq:
+                isg.pop(s_i, None)              # too late: its slot has left already
+                eng.pop(s_e, None)
                 self.counts["unpaired"] += 1
+                continue
+            if not (have_i and have_e):
+                partner = eng if have_i else isg
+                later = bool(partner) and max(partner) > (s_e if have_i else s_i)
+                if not later:
+                    break                       # the partner may still come
+                self.counts["unpaired"] += 1
+            t_i, v_i = isg.pop(s_i) if have_i else (-math.inf, None)
+            t_e, v_e = eng.pop(s_e) if have_e else (-math.inf, None)
             prev = self._last_sample_seq
             dt = self.cycle_s * (s_i - prev if prev is not None and s_i > prev else 1)
             self._last_sample_seq = s_i
             out.append(Sample(t=max(t_i, t_e), dt=dt,
-                              engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM,
-                              isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM,
-                              isg_torque=float(v_i["IsgTorque"]),
-                              fuel_injection=bool(v_e["FuelInjection"]), seq=s_i, resync=self._resync,
-                              cycle=self.cycle_s))
+                              engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM if v_e else math.nan,
+                              isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM if v_i else math.nan,
+                              isg_torque=float(v_i["IsgTorque"]) if v_i else math.nan,
+                              fuel_injection=bool(v_e["FuelInjection"]) if v_e else None, seq=s_i,
+                              resync=self._resync, cycle=self.cycle_s))
             self._resync = False
         return out
 

@@ -112,14 +112,43 @@ def _sinc2(x):
     return out
 
 
+def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray) -> list[np.ndarray]:
+    """Columns for the angle offsets that lost samples leave: a speed lost at sample j is an
+    estimate, and its error δ shifts every later angle by T·δ, so in kernel rows the angle
+    regressors carry δ·Λ(H_j), H_j the unit step at j: 1/12 in row j−1, 11/12 in row j, 1 after.
+    One unknown per lost sample whose step falls inside a block of rows (elsewhere the blocks'
+    own intercepts absorb it), restricted to that block; only columns that add rank are kept."""
+    n = len(lost) - 2
+    out = []
+    for b in range(blocks.shape[1]):
+        rows = np.flatnonzero(sel & (blocks[:, b] > 0))
+        if len(rows) < 2:
+            continue
+        basis = [np.ones(len(rows))]
+        for j in np.flatnonzero(lost):
+            step = np.zeros(len(lost))
+            step[j:] = 1.0
+            col = kernel_average(step)[rows]
+            if np.ptp(col) == 0.0 or np.linalg.matrix_rank(np.column_stack(basis + [col])) <= len(basis):
+                continue
+            basis.append(col)
+            full = np.zeros(n)
+            full[rows] = col
+            out.append(full)
+    return out
+
+
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
-                 stiffness_weight=None):
+                 stiffness_weight=None, lost=None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
     standard errors of J_ISG, Keq and i, condition number), rows used.  `damping` adds the
     chain and ISG damping regressors γ·m̄_E − δ·m̄_I (nearly collinear with the angle terms
     over one crank: they make Keq and J_ISG scatter by ±8 % between starts; off by default).
+    lost[j] marks samples whose speeds are estimates (a frame lost): rows k need real ISG data
+    at k and k+1 (the caller's mask), and each lost sample adds an angle-offset unknown
+    (step_columns) instead of ending the block of rows.
     """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
     a_e = np.cumsum(m_e) * ts
@@ -140,7 +169,8 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
     blocks = np.column_stack([block_indicators(sel & (w == v)) for v in np.unique(w[sel])]) \
         if sel.any() else block_indicators(sel)
-    x = np.column_stack(cols + [blocks])
+    steps = step_columns(np.asarray(lost, bool), blocks, sel) if lost is not None else []
+    x = np.column_stack(cols + [blocks] + steps)
     g, cov, cond = _lstsq(x[sel], dm_i[sel])
     j = 1.0 / g[0]
     gamma, delta = (g[3] * j, g[4] * j) if damping else (0.0, 0.0)

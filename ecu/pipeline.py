@@ -21,6 +21,7 @@ from .model import DrivetrainModel
 from .startup import StartConfig, StartDetector
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+FILLED_ENGINE, FILLED_ISG = 1, 2        # window rows: which channel's frame was lost
 
 
 @dataclass(frozen=True)
@@ -93,25 +94,34 @@ class EcuPipeline:
         self._window = None
         self._t_begin = None
         self.last_t = None
+        self._fuel = None                       # the last FuelInjection seen (None: not sent)
 
     # ------------------------------------------------------------------------------------
     def reset_estimator(self) -> None:
         """After an input timeout: the estimate restarts from the next sample."""
         self._initialised = False
 
-    def _record(self, t, dt, sample, filled):
-        row = (t, dt, sample.engine_speed, sample.isg_speed, sample.isg_torque,
-               self.eskf.damper_torque, bool(sample.fuel_injection) if sample.fuel_injection is not None
-               else sample.engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm,
-               filled, self.eskf.valid)
+    def _record(self, t, dt, engine_speed, isg_speed, isg_torque, fuel_injection, filled):
+        """One window row: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid); `filled`
+        is FILLED_ENGINE | FILLED_ISG for the channels whose frame was lost (estimated values)."""
+        fired = bool(fuel_injection) if fuel_injection is not None else \
+            engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm
+        row = (t, dt, engine_speed, isg_speed, isg_torque, self.eskf.damper_torque, fired, filled, self.eskf.valid)
         self._history.append(row)
         if self._window is not None:
             self._window.append(row)
 
     def feed(self, sample: Sample) -> list:
-        """Process one sample; returns the events it caused (StartBegun/StartReport/StartAborted)."""
+        """Process one sample; returns the events it caused (StartBegun/StartReport/StartAborted).
+
+        A partial sample (one input frame lost: its channel NaN) updates the ESKF with what
+        arrived; the window records the ESKF's estimate of the lost speed (the ISG torque held)
+        and flags it, so the learning treats it as unknown."""
         events = []
+        has_engine, has_isg = math.isfinite(sample.engine_speed), math.isfinite(sample.isg_speed)
         if not self._initialised:
+            if not (has_engine and has_isg):
+                return events               # the estimate starts from a complete sample
             self.eskf.reset(sample.engine_speed, sample.isg_speed)
             self._initialised = True
             self._clock = sample.t
@@ -123,23 +133,30 @@ class EcuPipeline:
         if cycle != self.cycle_s:
             self.cycle_s = cycle
             self.eskf.warm(cycle)
+        prev = self._history[-1] if self._history else None
+        isg_torque = sample.isg_torque if has_isg else (prev[4] if prev is not None else 0.0)
+        fuel = sample.fuel_injection if has_engine else self._fuel
         n = max(1, round(sample.dt / cycle))
         if n > 1:   # lost samples: predict across them, then a normal step over the last cycle
-            self.eskf.predict((n - 1) * cycle, sample.isg_torque)
-            for k in range(1, n):   # interpolated rows keep the window uniformly sampled
-                prev = self._history[-1] if self._history else None
-                if prev is not None:
+            self.eskf.predict((n - 1) * cycle, isg_torque)
+            if prev is not None:    # interpolated rows keep the window uniformly sampled
+                ends = (sample.engine_speed if has_engine else prev[2], sample.isg_speed if has_isg else prev[3],
+                        isg_torque)
+                for k in range(1, n):
                     w = k / n
-                    fake = Sample(prev[0] + k * cycle, cycle, (1 - w) * prev[2] + w * sample.engine_speed,
-                                  (1 - w) * prev[3] + w * sample.isg_speed, (1 - w) * prev[4] + w * sample.isg_torque,
-                                  sample.fuel_injection, sample.seq)
-                    self._record(fake.t, cycle, fake, True)
-        self.eskf.step(cycle, sample.isg_torque, sample.engine_speed, sample.isg_speed)
+                    self._record(prev[0] + k * cycle, cycle, *((1 - w) * prev[c] + w * end for c, end in
+                                                               zip((2, 3, 4), ends)),
+                                 fuel, FILLED_ENGINE | FILLED_ISG)
+        self.eskf.step(cycle, isg_torque, sample.engine_speed, sample.isg_speed)
+        est_engine, est_isg = self.eskf.mean_speeds
+        engine_speed = sample.engine_speed if has_engine else est_engine
+        isg_speed = sample.isg_speed if has_isg else est_isg
+        self._fuel = fuel
         self.last_t = sample.t
-        self._record(sample.t, cycle, sample, False)
+        self._record(sample.t, cycle, engine_speed, isg_speed, isg_torque, fuel,
+                     (0 if has_engine else FILLED_ENGINE) | (0 if has_isg else FILLED_ISG))
         was_armed = self.detector.phase == "armed"
-        change = self.detector.update(self._clock, sample.engine_speed * RPM_PER_RAD_S, sample.isg_torque,
-                                      sample.fuel_injection)
+        change = self.detector.update(self._clock, engine_speed * RPM_PER_RAD_S, isg_torque, fuel)
         torque = self.eskf.damper_torque
         if abs(torque) > 10.0 and self.eskf.valid:
             self._flank = 1.0 if torque > 0 else -1.0
@@ -148,7 +165,7 @@ class EcuPipeline:
             # torque pushed them to, so the twist restarts there (±θg; 0 if unknown).  This also
             # clears any drift or saturation of the last run.  (Restarting at 0, mid-gap, costs
             # ~27 N·m of bias during the next crank: θg·Keq.)
-            self.eskf.reset(sample.engine_speed, sample.isg_speed, self._flank * self.model.backlash_angle)
+            self.eskf.reset(engine_speed, isg_speed, self._flank * self.model.backlash_angle)
         if change == "begin":
             # at rest the engine rocks in its compression wells and the teeth may rattle to
             # either flank: let the filter relocate the twist anywhere across the gap
@@ -188,7 +205,9 @@ class EcuPipeline:
         window = Window(ts=cycle, t=np.array(cols[0]), engine_speed=np.array(cols[2]),
                         isg_speed=np.array(cols[3]), isg_torque=np.array(cols[4]),
                         damper_torque=np.array(cols[5]), fired=np.array(cols[6], bool),
-                        filled=np.array(cols[7], bool), valid=np.array(cols[8], bool))
+                        filled=np.array(cols[7], bool), valid=np.array(cols[8], bool),
+                        filled_engine=(np.array(cols[7], int) & FILLED_ENGINE) > 0,
+                        filled_isg=(np.array(cols[7], int) & FILLED_ISG) > 0)
         before = self.model
         result = analyse(window, before, self.analysis_config)
         after = before

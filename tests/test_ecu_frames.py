@@ -54,9 +54,12 @@ def run(decoder: InputDecoder, msgs) -> list:
 
 
 def cycle_of(sample) -> int:
-    k_e, k_i = round(sample.engine_speed * RPM - 10), round(sample.isg_speed * RPM - 2000)
-    assert k_e == k_i, f"sample pairs EngineData of cycle {k_e} with IsgData of cycle {k_i}"
-    return k_e
+    """The cycle a sample's frames were sent in (a partial sample: from the frame that came)."""
+    k_e = round(sample.engine_speed * RPM - 10) if math.isfinite(sample.engine_speed) else None
+    k_i = round(sample.isg_speed * RPM - 2000) if math.isfinite(sample.isg_speed) else None
+    assert k_e is not None or k_i is not None
+    assert None in (k_e, k_i) or k_e == k_i, f"sample pairs EngineData of cycle {k_e} with IsgData of cycle {k_i}"
+    return k_i if k_e is None else k_e
 
 
 @pytest.fixture
@@ -145,21 +148,27 @@ def test_nan_values_are_range_rejections():
 def test_some_lost_gives_dt_of_n_cycles(db):
     dec = InputDecoder(db)
     lost = {5, 9, 10, 20}                          # both frames lost: one and two cycles
-    eng_only_lost = {14}                           # only EngineData lost: that cycle has no sample
+    eng_only_lost, isg_only_lost = {14}, {24}      # one frame lost: a partial sample (NaN channel)
     msgs = []
     for k in range(30):
         if k in lost:
             continue
         e, i = cycle_frames(db, k)
-        msgs += [i] if k in eng_only_lost else [e, i]
+        msgs += [i] if k in eng_only_lost else [e] if k in isg_only_lost else [e, i]
     samples = run(dec, msgs)
     ks = [cycle_of(s) for s in samples]
-    assert ks == [k for k in range(30) if k not in lost | eng_only_lost]
+    assert ks == [k for k in range(30) if k not in lost]
     for prev, s in zip(ks, samples[1:]):
         assert s.dt == pytest.approx(CYCLE * (cycle_of(s) - prev))
     assert {round(s.dt / CYCLE) for s in samples[1:]} == {1, 2, 3}
-    assert dec.lost_frames == 2 * 1 + 2 * 2 + 2 * 1 + 1        # per stream, from the counter gaps
-    assert dec.counts["unpaired"] == 1 and dec.rejected_total == 0
+    partial = {cycle_of(s): s for s in samples if not (math.isfinite(s.engine_speed) and math.isfinite(s.isg_speed))}
+    assert set(partial) == eng_only_lost | isg_only_lost
+    assert math.isnan(partial[14].engine_speed) and partial[14].fuel_injection is None
+    assert math.isfinite(partial[14].isg_speed) and math.isfinite(partial[14].isg_torque)
+    assert math.isnan(partial[24].isg_speed) and math.isnan(partial[24].isg_torque)
+    assert math.isfinite(partial[24].engine_speed) and partial[24].fuel_injection is not None
+    assert dec.lost_frames == 2 * 1 + 2 * 2 + 2 * 1 + 1 + 1     # per stream, from the counter gaps
+    assert dec.counts["unpaired"] == 2 and dec.rejected_total == 0
 
 
 def test_three_lost_frames_resynchronise_on_the_next_two(db):
@@ -204,10 +213,11 @@ def test_counter_restart_resynchronises(db):
         msgs += [e, i]
     samples = run(dec, msgs)
     ks = [cycle_of(s) for s in samples]
-    assert ks == list(range(20)) + list(range(21, 45))     # only cycle 20's IsgData is lost
+    assert ks == list(range(45))                            # only cycle 20's IsgData is lost:
+    assert math.isnan(samples[20].isg_speed)                # its EngineData leaves alone
     assert dec.rejected == {"counter_sequence": 1}
     assert dec.counts["counter_restart"] == 1
-    after = [s for s in samples if cycle_of(s) > 20]
+    after = [s for s in samples if cycle_of(s) >= 20]
     assert after[0].resync and not any(s.resync for s in after[1:])
 
 
@@ -310,4 +320,6 @@ def test_random_fault_sequences_keep_samples_right(faults, seed):
     for prev, s in zip(ks, samples[1:]):
         if not s.resync:
             assert s.dt == pytest.approx(CYCLE * (cycle_of(s) - prev))
-    assert all(0 <= k < len(faults) and faults[k] not in ("drop", "drop_eng") for k in ks)
+    assert all(0 <= k < len(faults) and faults[k] != "drop" for k in ks)
+    # a cycle whose EngineData was dropped leaves (if at all) as a partial sample, never paired
+    assert all(math.isnan(s.engine_speed) for k, s in zip(ks, samples) if faults[k] == "drop_eng")

@@ -206,9 +206,11 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
                   for k in ef if ef[k] > max(1.5 * ec[k], FLOOR)]
     print("error %, (clean, jitter+dup+reorder, +10 % loss):", table)
     if worse:
-        message = ("10 % frame loss: " + ", ".join(worse) + ".  Known gap in the learning (ecu/analysis.py): "
-                   "kernel rows need three consecutive real samples, so 10 % frame loss (19 % of sample pairs) "
-                   "removes about half the rows of the ISG- and engine-side regressions")
+        message = ("10 % frame loss: " + ", ".join(worse) + ".  Known gap in the learning (ecu/learning.py): "
+                   "a lost speed is an unknown (its ESKF estimate is ~0.6 rad/s off), so each loss adds an angle-offset "
+                   "unknown to the ISG-side regression; those offsets absorb the slow part of the twist, and with it the "
+                   "ISG torque's variation that fixes the scale of J_ISG and Keq (in-process, 20 seeds × 2 starts: "
+                   "Keq 4.0 % mean |error|, J_ISG 4.1 %, J_ICE 3.3 %, natural frequency 0.45 %)")
         if STRICT:
             pytest.fail(message)
         pytest.xfail(message)
