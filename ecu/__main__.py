@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import signal
@@ -96,6 +97,10 @@ def run(args) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
+    # everything allocated so far (imports, warmed matrices) lives as long as the process: out of
+    # the collector's reach, so that a full collection mid-run does not walk ~10⁵ objects (ms)
+    gc.collect()
+    gc.freeze()
     try:
         service.emit({"event": "ready", **bus_description(bus), "tick_ms": args.tick_ms,
                       "model": model.as_dict(), "from_store": from_store})

@@ -79,6 +79,9 @@ class EcuPipeline:
     analysis_config: AnalysisConfig = field(default_factory=AnalysisConfig)
     learn: bool = True              # switch the ESKF to accepted learned parameters
     cycle_s: float | None = None    # input cycle (DBC); None: the first sample's interval
+    # True: a finished start's analysis waits for complete_analysis() (the ECU's tick runs it
+    # after its cyclic sends); False: feed() runs it and returns the report at once
+    defer_analysis: bool = False
 
     def __post_init__(self):
         self.eskf = Eskf(self.model, self.tuning)
@@ -95,6 +98,7 @@ class EcuPipeline:
         self._t_begin = None
         self.last_t = None
         self._fuel = None                       # the last FuelInjection seen (None: not sent)
+        self._finished = None                   # (rows, t_end, cycle) of a start awaiting analysis
 
     # ------------------------------------------------------------------------------------
     def reset_estimator(self) -> None:
@@ -178,7 +182,11 @@ class EcuPipeline:
             self._t_begin = self._window[0][0]
             events.append(StartBegun(self.start_id, sample.t))
         elif change == "end":
-            events.append(self._finish(sample.t, cycle))
+            self.state = EcuState.ANALYSING
+            self._finished = (self._window, sample.t, cycle)
+            self._window = None
+            if not self.defer_analysis:
+                events += self.complete_analysis()
         elif isinstance(change, tuple):
             events.append(self._abort(sample.t, change[1]))
         elif self.state == EcuState.REPORTED and not self.detector.in_progress and self.detector.phase == "armed":
@@ -197,10 +205,15 @@ class EcuPipeline:
         self.faults |= FaultFlag.START_ABORTED
         return StartAborted(self.start_id, t, reason)
 
-    def _finish(self, t_end: float, cycle: float) -> StartReport:
-        self.state = EcuState.ANALYSING
-        rows = self._window
-        self._window = None
+    def complete_analysis(self) -> list:
+        """Analyse the start that ended (if any): [StartReport] or []."""
+        if self._finished is None:
+            return []
+        rows, t_end, cycle = self._finished
+        self._finished = None
+        return [self._finish(rows, t_end, cycle)]
+
+    def _finish(self, rows: list, t_end: float, cycle: float) -> StartReport:
         cols = list(zip(*rows))
         window = Window(ts=cycle, t=np.array(cols[0]), engine_speed=np.array(cols[2]),
                         isg_speed=np.array(cols[3]), isg_torque=np.array(cols[4]),

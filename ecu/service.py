@@ -10,7 +10,10 @@ Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumula
    estimate is marked invalid and restarts when data returns; the start detector stays armed
    over a short gap at rest, and re-arms (needs the engine at rest again) when a stream
    restarts after a longer silence (a sample with `resync`);
-4. send EcuTorqueEstimate every tick, EcuStatus every 100 ms, the result frames after a start;
+4. at deadline + SEND_OFFSET_S, send EcuTorqueEstimate (every tick) and EcuStatus (every
+   100 ms), so that their send times do not move with the work steps 1-3 found; then a start
+   that ended in this tick is analysed and its result frames sent (the pipeline defers the
+   analysis to here, EcuPipeline.complete_analysis);
 5. count an overrun when the work ends after the deadline (and apart, as `overruns_starved`,
    those whose tick used less CPU time than one period: the OS ran something else meanwhile).
 """
@@ -31,6 +34,10 @@ from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
 from .store import Store
 
 MAX_FRAMES_PER_TICK = 20000
+# the cyclic frames leave this long after the tick's deadline: time for the receive and the
+# estimator steps (p99 0.3 ms of CPU at 10 ms input, 1.4 ms at 1 ms input), which then do not
+# move the send; the heavier work (a start's analysis, its result frames) comes after the send
+SEND_OFFSET_S = 0.002
 DRAIN_BUDGET = 0.4          # live: at most this fraction of the tick period spent receiving
 SATURATE_16 = 0xFFFF
 
@@ -58,7 +65,8 @@ class ClampingEncoder(ProtectedEncoder):
 
 class EcuService:
     def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
-                 max_starts: int | None = None, tick_s: float = 0.02, emit=None):
+                 max_starts: int | None = None, tick_s: float = 0.02, emit=None,
+                 send_offset_s: float = SEND_OFFSET_S):
         self.bus = bus
         self.db = db if db is not None else dbc.load()
         self.pipeline = pipeline
@@ -69,6 +77,7 @@ class EcuService:
         self.store = store
         self.max_starts = max_starts
         self.tick_s = tick_s
+        self.send_offset_s = send_offset_s
         self.emit = emit or (lambda event: print(json.dumps(event), flush=True))
         names = (dbc.ECU_TORQUE_ESTIMATE, dbc.ECU_STATUS, dbc.ECU_RESONANCE, dbc.ECU_RESONANCE_BAND,
                  dbc.ECU_LEARNED_PARAMS_1, dbc.ECU_LEARNED_PARAMS_2)
@@ -88,6 +97,9 @@ class EcuService:
         # kept the ECU off the CPU) to this, so that the estimator and the sends still fit
         self.drain_budget_s = None
         self.drain_deferred = 0
+        self._clock, self._sleep = time.monotonic, time.sleep     # run() sets the ones it uses
+        self.waited_s = 0.0                      # the last tick's wait for its send point
+        pipeline.defer_analysis = True           # a start's analysis runs after the tick's sends
 
     def _warm_analysis(self) -> None:
         """Run the post-start analysis once on a dummy window (first-call costs off the tick)."""
@@ -108,6 +120,12 @@ class EcuService:
         except (can.CanError, OSError, ValueError):
             self.send_errors += 1
 
+    def _send_frame(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError):
+            self.send_errors += 1
+
     def _send_results(self, report: StartReport) -> None:
         a = report.analysis
         sid = report.start_id % 64
@@ -124,13 +142,13 @@ class EcuService:
                                               "ParamsAccepted": accepted})
         self._send(dbc.ECU_LEARNED_PARAMS_2, {"InertiaIsg": m.inertia_isg, "InertiaIce": m.inertia_ice, "StartId": sid})
 
-    def _send_status(self) -> None:
+    def _status_signals(self) -> dict:
         p = self.pipeline
         state = EcuState.FAULT if self.timed_out else p.state
-        self._send(dbc.ECU_STATUS, {
+        return {
             "EcuState": int(state), "FaultFlags": int(self.fault_flags()),
             "RejectedFrames": min(self.decoder.rejected_total, SATURATE_16),
-            "TickOverruns": min(self.overruns, SATURATE_16), "StartsReported": self.reports % 256})
+            "TickOverruns": min(self.overruns, SATURATE_16), "StartsReported": self.reports % 256}
 
     def fault_flags(self) -> FaultFlag:
         flags = self.pipeline.faults
@@ -175,7 +193,42 @@ class EcuService:
             for event in self.pipeline.feed(sample):
                 self._handle(event)
 
-    def tick(self, now: float) -> None:
+    def _periodic_frames(self) -> list[can.Message]:
+        """The cyclic frames of the next tick, encoded now: EcuTorqueEstimate every tick,
+        EcuStatus every 100 ms, with the state this tick leaves."""
+        valid = 0 if self.timed_out or not self.pipeline.estimating else 1
+        frames = [(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
+                                             "DisturbanceEst": self.pipeline.eskf.disturbance,
+                                             "EstimateValid": valid})]
+        if self.ticks % max(1, round(0.1 / self.tick_s)) == 0:
+            frames.append((dbc.ECU_STATUS, self._status_signals()))
+        out = []
+        for name, signals in frames:
+            try:
+                out.append(self.enc[name].frame(signals))
+            except ValueError:
+                self.send_errors += 1
+        return out
+
+    def tick(self, now: float, send_at: float | None = None) -> None:
+        """One tick: receive and estimate; send the cyclic frames at `send_at` (clock of `now`;
+        None: right away); then the deferred work (a finished start's analysis, its result
+        frames and store write), so that it never moves the cyclic frames."""
+        self._receive(now)
+        self.waited_s = 0.0
+        if send_at is not None:
+            wait = send_at - self._clock()
+            if wait > 0:
+                t0 = self._clock()
+                self._sleep(wait)
+                self.waited_s = self._clock() - t0    # idle, not the tick's cost
+        for msg in self._periodic_frames():
+            self._send_frame(msg)
+        for event in self.pipeline.complete_analysis():
+            self._handle(event)
+        self.ticks += 1
+
+    def _receive(self, now: float) -> None:
         decoder = self.decoder
         wall = self.rx_clock() if self.rx_clock is not None else None
         budget_end = time.perf_counter() + self.drain_budget_s if self.drain_budget_s else None
@@ -213,25 +266,19 @@ class EcuService:
         if late:
             self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
         self.timed_out = late
-        valid = 0 if self.timed_out or not self.pipeline.estimating else 1
-        self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
-                                             "DisturbanceEst": self.pipeline.eskf.disturbance,
-                                             "EstimateValid": valid})
-        if self.ticks % max(1, round(0.1 / self.tick_s)) == 0:
-            self._send_status()
-        self.ticks += 1
 
     def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
             cpu_clock=time.thread_time) -> int:
         self.rx_clock = rx_clock
+        self._clock, self._sleep = clock, sleep
         self.drain_budget_s = DRAIN_BUDGET * self.tick_s
         deadline = clock()
         while not self.stop_requested:
             start, cpu = clock(), cpu_clock()
-            self.tick(start)
+            self.tick(start, send_at=deadline + self.send_offset_s)
             end, cpu = clock(), cpu_clock() - cpu
             if len(self.tick_cost_s) < 100000:
-                self.tick_cost_s.append(end - start)
+                self.tick_cost_s.append(end - start - self.waited_s)
                 self.tick_cpu_s.append(cpu)
             deadline += self.tick_s
             if end > deadline:

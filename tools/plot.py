@@ -34,9 +34,9 @@ class Recorder(EcuPipeline):
         self.armed |= self.detector.phase != "unarmed"
         return events
 
-    def _finish(self, t_end, cycle):
-        rows = self._window                  # (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid)
-        report = super()._finish(t_end, cycle)
+    def _finish(self, rows, t_end, cycle):
+        # rows: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid)
+        report = super()._finish(rows, t_end, cycle)
         self.windows[report.start_id] = np.array(rows, dtype=float)
         return report
 
