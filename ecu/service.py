@@ -83,6 +83,8 @@ class EcuService:
                  dbc.ECU_LEARNED_PARAMS_1, dbc.ECU_LEARNED_PARAMS_2)
         self.enc = {n: ClampingEncoder(self.db, n) for n in names}
         self.ticks = self.overruns = self.send_errors = self.recv_errors = 0
+        self.slot = 0                # the tick's slot on the schedule (ticks + skipped_ticks)
+        self.skipped_ticks = 0       # slots given up after an overrun (their frames are not sent)
         self.reports = 0
         self.timed_out: set[str] = set()
         self.stop_requested = False
@@ -200,7 +202,8 @@ class EcuService:
         frames = [(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
                                              "DisturbanceEst": self.pipeline.eskf.disturbance,
                                              "EstimateValid": valid})]
-        if self.ticks % max(1, round(0.1 / self.tick_s)) == 0:
+        if self.slot % max(1, round(0.1 / self.tick_s)) == 0:      # on the schedule's grid, so
+            # skipped ticks (below) do not shift EcuStatus's 100 ms phase
             frames.append((dbc.ECU_STATUS, self._status_signals()))
         out = []
         for name, signals in frames:
@@ -227,6 +230,7 @@ class EcuService:
         for event in self.pipeline.complete_analysis():
             self._handle(event)
         self.ticks += 1
+        self.slot += 1
 
     def _receive(self, now: float) -> None:
         decoder = self.decoder
@@ -287,6 +291,8 @@ class EcuService:
                     self.overruns_starved += 1      # its work fitted: the OS ran something else
                 missed = math.floor((end - deadline) / self.tick_s)
                 deadline += missed * self.tick_s     # skip ticks we cannot catch up with
+                self.slot += missed
+                self.skipped_ticks += missed
             if self.max_starts is not None and self.reports >= self.max_starts:
                 break
             sleep(max(0.0, deadline - clock()))
@@ -299,6 +305,7 @@ class EcuService:
 
         costs, cpu = self.tick_cost_s, self.tick_cpu_s
         return {"ticks": self.ticks, "overruns": self.overruns, "overruns_starved": self.overruns_starved,
+                "skipped_ticks": self.skipped_ticks,
                 "reports": self.reports, "send_errors": self.send_errors, "recv_errors": self.recv_errors,
                 "drain_deferred": self.drain_deferred,
                 "tick_ms_p50": pct(costs, 0.5), "tick_ms_p99": pct(costs, 0.99), "tick_ms_max": pct(costs, 1.0),

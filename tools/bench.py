@@ -120,9 +120,16 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         e = _get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
         secs = _get(r, "bus", "seconds")
         note = "" if secs and secs >= 600 else f"extrapolated from {secs:g} s" if secs else ""
-        add(f"{name} no drift over 10 min (|drift| - 2 sigma < 1 ms / 10 min)", d,
-            d is not None and e is not None and abs(d) - e < 1.0,
+        add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d,
+            d is not None and e is not None and abs(d) < 1.0 and e < 1.0,
             f"{note}; +-{e} ms at 2 sigma" if e is not None else note)
+    # the frame count: every schedule slot has its frame, or the ECU says it skipped that tick
+    # (an overrun it could not catch up with: the OS kept it off the CPU for over a tick)
+    missing = _get(r, "bus", "timing", "EcuTorqueEstimate", "missing")
+    skipped = _get(r, "bus", "ecu_stopped", "skipped_ticks")
+    add("EcuTorqueEstimate frames = elapsed ticks - skipped ticks, within one frame", missing,
+        missing is not None and skipped is not None and abs(missing - skipped) <= 1,
+        f"{missing} missing, ECU skipped {skipped} ticks")
     v = _get(r, "load", "ecu_max_ok_rate")
     add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750)
     sp = _get(r, "decode", "speedup_cpu")

@@ -138,8 +138,9 @@ def timing(t: np.ndarray, ids: np.ndarray) -> dict:
 
 def _drift(t: np.ndarray, phase: np.ndarray, bins: int = 12):
     """Slope and its standard error of the schedule's phase (arrival - t0 - k*nominal): a
-    line through the earliest frame of each of ``bins`` time bins, so late frames (a busy
-    machine) do not count as drift; only a schedule that slips moves those."""
+    line through the median phase of each of ``bins`` time bins, so late frames (a busy
+    machine; one more than half a period late even wraps to the next slot) do not count as
+    drift; only a schedule that slips moves the medians."""
     if t.size < 4 * bins or t[-1] <= 0:
         return float("nan"), float("nan")
     edges = np.linspace(0.0, t[-1], bins + 1)
@@ -148,8 +149,7 @@ def _drift(t: np.ndarray, phase: np.ndarray, bins: int = 12):
     for b in range(bins):
         sel = np.flatnonzero(which == b)
         if sel.size:
-            j = sel[np.argmin(phase[sel])]
-            x.append(t[j]); y.append(phase[j])
+            x.append(float(np.median(t[sel]))); y.append(float(np.median(phase[sel])))
     x, y = np.array(x), np.array(y)
     (slope, icept), res, *_ = np.polyfit(x, y, 1, full=True)
     resid = y - (slope * x + icept)

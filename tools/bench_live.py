@@ -69,7 +69,7 @@ def timing_run(seconds: float) -> dict:
         keep = (t >= t_from) & (t <= t_to)
         return {"seconds": seconds, "timing": timing(t[keep], ids[keep]),
                 "ecu_rss_mb": rss, "ecu_stopped": {k: stopped.get(k) for k in
-                                                   ("ticks", "overruns", "tick_ms_p50", "tick_ms_p99",
+                                                   ("ticks", "overruns", "skipped_ticks", "tick_ms_p50", "tick_ms_p99",
                                                     "tick_ms_max", "reports")},
                 "startup": {"ecu_ready_s": round(t_ecu_ready - t_ecu, 3),
                             "ecu_first_frame_s": _first_after(t, ids, 0x200, t_ecu),
