@@ -122,7 +122,7 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         note = "" if secs and secs >= 600 else f"extrapolated from {secs:g} s" if secs else ""
         add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d,
             d is not None and e is not None and abs(d) < 1.0 and e < 1.0,
-            f"{note}; +-{e} ms at 2 sigma" if e is not None else note)
+            "; ".join(x for x in (note, f"+-{e} ms at 2 sigma" if e is not None else "") if x))
     # the frame count: every schedule slot has its frame, or the ECU says it skipped that tick
     # (an overrun it could not catch up with: the OS kept it off the CPU for over a tick)
     missing = _get(r, "bus", "timing", "EcuTorqueEstimate", "missing")

@@ -140,3 +140,26 @@ class BusCollector(threading.Thread):
     def stop(self):
         self._halt.set()
         self.join(timeout=2)
+
+
+def socket_ports(pid: int) -> dict[str, list]:
+    """{'tcp_listen': [ports], 'udp': [ports], 'other_inet': n} of one process, from /proc."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = {"tcp_listen": [], "tcp": [], "udp": []}
+    for kind in ("tcp", "tcp6", "udp", "udp6"):
+        for line in Path(f"/proc/{pid}/net/{kind}").read_text().splitlines()[1:]:
+            f = line.split()
+            if f[9] in inodes:
+                port = int(f[1].rsplit(":", 1)[1], 16)
+                if kind.startswith("udp"):
+                    out["udp"].append(port)
+                else:
+                    out["tcp_listen" if f[3] == "0A" else "tcp"].append(port)
+    return out
