@@ -52,6 +52,10 @@ class Window:
     valid: np.ndarray | None = None   # bool: the ESKF estimate was trustworthy (not saturated)
     filled_engine: np.ndarray | None = None   # bool: the engine speed is an estimate (None: = filled)
     filled_isg: np.ndarray | None = None      # bool: the ISG speed and torque are estimates
+    # N·m, the elastic part T(θ̂) of the estimate (None: damper_torque), searched for the
+    # resonance: the viscous part C·θ̇ carries the speed sensors' noise, differentiated (15
+    # drivetrains × 20 noise seeds: resonance error mean 0.68 %, max 62 % with it, 0.22 / 13 % without)
+    spring_torque: np.ndarray | None = None
 
     def lost(self) -> tuple[np.ndarray, np.ndarray]:
         """(engine channel lost, ISG channel lost) per sample."""
@@ -208,7 +212,8 @@ def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = Ana
         exc = None
         if config.excitation_order is not None:
             exc = config.excitation_order * window.engine_speed / (2 * math.pi)
-        res = cwt.find_resonance(window.damper_torque, fs, voices_per_octave=config.voices_per_octave,
+        torque = window.damper_torque if window.spring_torque is None else window.spring_torque
+        res = cwt.find_resonance(torque, fs, voices_per_octave=config.voices_per_octave,
                                  f_min=config.f_min_hz, f_max=f_max, detrend=config.detrend,
                                  excitation_hz=exc)
     except ValueError as exc:

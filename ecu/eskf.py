@@ -18,7 +18,9 @@ Corrections to the paper, each selectable so that its variant stays comparable:
 * `speed_model="mean"` (default): a crank or resolver speed reading is the mean over the last
   interval (Δφ/Ts).  Two interval-integral states ξ̇ = ω make y_k = (1/Ts)·∫ω dt exact.  At 50 Hz
   a 14.5 Hz oscillation reads 13 % smaller and 10 ms late as a mean; `"point"` is the paper's.
-* `DrivetrainModel.chain="piecewise"` (default) vs the paper's `"linear"`.
+* `DrivetrainModel.chain="piecewise"` (default) vs the paper's `"linear"`; the piecewise chain
+  carries the damper's viscous torque C·θ̇ in stage 2 (`damped`), the plant's true damper
+  torque does too.
 Covariance update in Joseph form, symmetrised.
 
 Tuning (tools/paper.py --tune; default drivetrain, 100 Hz, three consecutive starts, damper-
@@ -64,6 +66,17 @@ class EskfTuning:
             raise ValueError("noise densities must be positive")
 
 
+def damped(model: DrivetrainModel, slope: float) -> bool:
+    """Whether the damper's viscous term C·θ̇ enters on a chain segment: in damper stage 2 only.
+    In the gap there is no torque; in stage 1, just after the teeth close, the chain's twist rate
+    ω_ICE − ω_ISG/i is the mesh's closing speed rather than the damper's, and C times it
+    overshoots the impact (default start, first contact samples: −14.0 / −48.2 N·m estimated vs
+    −11.3 / −43.9 true, −9.4 / −45.7 undamped), which moves the resonance peak by +1.3 %.
+    15-drivetrain sweep, clean: RMSE 1.12 % of peak undamped, 0.91 % damped everywhere in contact,
+    0.96 % stage 2 only; resonance vs true peak max 1.00 / 1.31 / 0.35 %."""
+    return model.chain == "piecewise" and slope >= model.keq * (1 - 1e-9)
+
+
 def segment_model(model: DrivetrainModel, slope: float, offset: float):
     """Continuous [x; ξ] system of one chain segment: A (6×6), B (6×2, inputs [T_ISG, 1]), G Qc Gᵀ shape."""
     i, ji, je = model.gear_ratio, model.inertia_isg, model.inertia_ice
@@ -71,6 +84,10 @@ def segment_model(model: DrivetrainModel, slope: float, offset: float):
     a[0, 2], a[0, 3] = -slope / je, 1.0 / je
     a[1, 2] = slope / (ji * i)
     a[2, 0], a[2, 1] = 1.0, -1.0 / i
+    c = model.damper_damping if damped(model, slope) else 0.0
+    # T_shf = slope·θ + offset + C·θ̇, θ̇ = ω_ICE − ω_ISG/i
+    a[0, 0], a[0, 1] = -c / je, c / (i * je)
+    a[1, 0], a[1, 1] = c / (ji * i), -c / (ji * i * i)
     a[4, 0] = a[5, 1] = 1.0                     # ξ̇ = ω (interval integrals)
     b = np.zeros((6, 2))
     b[1, 0] = 1.0 / ji
@@ -289,7 +306,18 @@ class Eskf:
 
     @property
     def damper_torque(self) -> float:
-        """T̂_shf, N·m (eq. 13)."""
+        """T̂_shf = T(θ̂) + C·(ω̂_ICE − ω̂_ISG/i), N·m (eq. 13 with the damper's damping, see `damped`)."""
+        theta = self.x[2]
+        torque = self.shaft_torque(theta)
+        c = self.model.damper_damping
+        if c and damped(self.model, self._segments[self.segment(theta)][2]):
+            torque += c * (self.x[0] - self.x[1] / self.model.gear_ratio)
+        return float(torque)
+
+    @property
+    def spring_torque(self) -> float:
+        """T(θ̂), N·m: the elastic part of the damper torque (what the resonance search uses: the
+        viscous part C·θ̇ carries the speed sensors' noise, differentiated)."""
         return float(self.shaft_torque(self.x[2]))
 
     @property

@@ -70,6 +70,9 @@ class LearningBounds:
 
 def _lstsq(x: np.ndarray, y: np.ndarray):
     """Column-scaled least squares: (θ, covariance of θ, condition number of the scaled X)."""
+    if x.shape[0] == 0:
+        n = x.shape[1]
+        return np.full(n, math.nan), np.full((n, n), math.inf), math.inf
     scale = np.sqrt(np.sum(x * x, axis=0))
     scale[scale == 0] = 1.0
     xs = x / scale
@@ -198,6 +201,8 @@ def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, row
     u_bar = 0.5 * (u[1:-1] + u[2:])
     resid = j * dm_i - u_bar - alpha * kernel_average(a_e) + beta * kernel_average(a_i)
     blocks = block_indicators(sel)
+    if sel.sum() < blocks.shape[1] + 2:
+        return 0.0                          # no rows to tell it (e.g. every other engine speed lost)
     twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
     x = np.column_stack([twist_rate, blocks])
     g, _, _ = _lstsq(x[sel], resid[sel])

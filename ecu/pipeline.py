@@ -106,11 +106,13 @@ class EcuPipeline:
         self._initialised = False
 
     def _record(self, t, dt, engine_speed, isg_speed, isg_torque, fuel_injection, filled):
-        """One window row: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid); `filled`
-        is FILLED_ENGINE | FILLED_ISG for the channels whose frame was lost (estimated values)."""
+        """One window row: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid, T̂_spring);
+        `filled` is FILLED_ENGINE | FILLED_ISG for the channels whose frame was lost (estimated
+        values); T̂_spring the elastic part T(θ̂), which the resonance search uses."""
         fired = bool(fuel_injection) if fuel_injection is not None else \
             engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm
-        row = (t, dt, engine_speed, isg_speed, isg_torque, self.eskf.damper_torque, fired, filled, self.eskf.valid)
+        row = (t, dt, engine_speed, isg_speed, isg_torque, self.eskf.damper_torque, fired, filled, self.eskf.valid,
+               self.eskf.spring_torque)
         self._history.append(row)
         if self._window is not None:
             self._window.append(row)
@@ -220,7 +222,8 @@ class EcuPipeline:
                         damper_torque=np.array(cols[5]), fired=np.array(cols[6], bool),
                         filled=np.array(cols[7], bool), valid=np.array(cols[8], bool),
                         filled_engine=(np.array(cols[7], int) & FILLED_ENGINE) > 0,
-                        filled_isg=(np.array(cols[7], int) & FILLED_ISG) > 0)
+                        filled_isg=(np.array(cols[7], int) & FILLED_ISG) > 0,
+                        spring_torque=np.array(cols[9]))
         before = self.model
         result = analyse(window, before, self.analysis_config)
         after = before

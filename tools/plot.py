@@ -1,7 +1,7 @@
 """Per-start views of tools.analyze: the windows, the table, the truth comparison, the figures.
 
 A start window is the array of rows EcuPipeline records (kept by ``Recorder``): columns
-t, dt, ω_ICE, ω_ISG (rad/s), T_ISG, T̂_damper (N·m), fired, filled, valid.
+t, dt, ω_ICE, ω_ISG (rad/s), T_ISG, T̂_damper (N·m), fired, filled, valid, T̂_spring (N·m).
 matplotlib is imported only here, lazily, with the Agg backend.
 """
 from __future__ import annotations
@@ -35,7 +35,7 @@ class Recorder(EcuPipeline):
         return events
 
     def _finish(self, rows, t_end, cycle):
-        # rows: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid)
+        # rows: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid, T̂_spring)
         report = super()._finish(rows, t_end, cycle)
         self.windows[report.start_id] = np.array(rows, dtype=float)
         return report
@@ -124,7 +124,7 @@ def plot_start(path, report, rows, config, true=None, title=""):
     ax2.set_ylabel("torque (N·m)")
     ax2.legend(loc="upper left", fontsize=8)
     f_max = min(config.f_max_hz, 0.74 * fs / 2)
-    freqs, mag, coi = cwt.scalogram(rows[:, 5], fs, config.voices_per_octave, config.f_min_hz, f_max,
+    freqs, mag, coi = cwt.scalogram(rows[:, 9], fs, config.voices_per_octave, config.f_min_hz, f_max,
                                     pad="zero", detrend=config.detrend)
     mesh = ax3.pcolormesh(t, freqs, mag, shading="nearest", cmap="viridis")
     fig.colorbar(mesh, cax=ax3.inset_axes([1.01, 0, 0.015, 1]), label="|W| (N·m)")
