@@ -119,10 +119,11 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         d = _get(r, "bus", "timing", name, "drift_ms_per_10min")
         e = _get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
         secs = _get(r, "bus", "seconds")
-        note = "" if secs and secs >= 600 else f"extrapolated from {secs:g} s" if secs else ""
-        add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d,
+        long_run = bool(secs and secs >= 600)      # a shorter run cannot bound 10 minutes' drift
+        add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d if long_run else None,
             d is not None and e is not None and abs(d) < 1.0 and e < 1.0,
-            "; ".join(x for x in (note, f"+-{e} ms at 2 sigma" if e is not None else "") if x))
+            f"+-{e} ms at 2 sigma" if long_run and e is not None else
+            f"needs --long ({secs:g} s run: {d:+.2f} +-{e} ms/10 min extrapolated)" if secs and d is not None else "")
     # the frame count: every schedule slot has its frame, or the ECU says it skipped that tick
     # (an overrun it could not catch up with: the OS kept it off the CPU for over a tick)
     missing = _get(r, "bus", "timing", "EcuTorqueEstimate", "missing")
