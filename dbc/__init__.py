@@ -77,6 +77,7 @@ class FaultFlag(enum.IntFlag):
     STORE_ERROR = 1 << 5
     NO_RESONANCE = 1 << 6
     INPUT_RANGE = 1 << 7
+    INPUT_FRAMES_LOST = 1 << 8          # an input alive counter skipped (frames lost on the bus)
 
 
 class DbcError(ValueError):

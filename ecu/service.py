@@ -163,6 +163,8 @@ class EcuService:
             flags |= FaultFlag.E2E_ERROR
         if bad["range"]:
             flags |= FaultFlag.INPUT_RANGE
+        if self.decoder.lost_frames:
+            flags |= FaultFlag.INPUT_FRAMES_LOST
         return flags
 
     # ---- events ------------------------------------------------------------------------

@@ -136,11 +136,11 @@ def test_value_tables_and_enums(db):
     assert dbc.EcuState.FAULT == 4
     comment = db.get_message_by_name("EcuStatus").get_signal_by_name("FaultFlags").comment
     bits = ["EngineDataTimeout", "IsgDataTimeout", "E2eError", "StartAborted",
-            "LearningRejected", "StoreError", "NoResonance", "InputRange"]
+            "LearningRejected", "StoreError", "NoResonance", "InputRange", "InputFramesLost"]
     for bit, word in enumerate(bits):
         assert f"bit {bit} {word}" in comment
     flags = [f for f in dbc.FaultFlag if f]
-    assert [f.value for f in flags] == [1 << b for b in range(8)]
+    assert [f.value for f in flags] == [1 << b for b in range(9)]
     assert dbc.FaultFlag.E2E_ERROR | dbc.FaultFlag.INPUT_RANGE == 0x84
 
 

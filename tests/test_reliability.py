@@ -164,6 +164,7 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     assert status["RejectedFrames"] == fl["rejected_total"]
     assert status["TickOverruns"] == summary["lossy"]["overruns"]
     assert int(status["FaultFlags"]) & FaultFlag.E2E_ERROR
+    assert int(status["FaultFlags"]) & FaultFlag.INPUT_FRAMES_LOST
 
     # accuracy: faulty error within max(1.5 × clean, FLOOR), for every start both analysed
     assert any(r["event"] == "report" for r in lossy), lossy
