@@ -26,9 +26,9 @@ def clean():
 
 def test_clean_start_meets_the_targets(clean):
     e = ex.errors(clean, PARAMS)
-    assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.00 (target 0.5 mean / 1 max)
+    assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.01 (target 0.5 mean / 1 max)
     assert abs(e["natural_vs_eigen"]) < 0.5                   # measured 0.06 (paper 1.1)
-    assert e["rmse_pct_of_peak"] < 1.3                        # measured 0.91 (target 1.0; paper 2.08 N·m)
+    assert e["rmse_pct_of_peak"] < 1.0                        # measured 0.74 (target 1.0; paper 2.08 N·m)
     assert abs(e["keq"]) < 1.5                                # measured 0.34 (paper 3.06)
     assert abs(e["inertia_isg"]) < 1.5                        # measured 0.59 (paper 1.37)
     assert abs(e["gear_ratio"]) < 0.02                        # measured 0.001 (paper 0.05)
@@ -67,3 +67,17 @@ def test_paper_midpoint_rule_reproduces_14_698_hz():
     res = r50.report.analysis.resonance
     assert res.paper_frequency_hz == pytest.approx(14.698, abs=0.001)
     assert math.isfinite(res.frequency_hz)
+
+
+def test_two_dof_consistent_plant_learns_within_half_a_percent():
+    """Linear damper, no lash, no damping the learning does not model, shafts 10x stiffer: the
+    plant is the ECU's 2-DOF model, and the learned parameters are within 0.5 % of eq. 6
+    (measured 0.09 / 0.02 / 0.001 / 0.13 % for Keq, J_ISG, i, J_ICE)."""
+    d = PARAMS.drivetrain
+    dt = replace(d, K23_stage1=d.K23_stage2, backlash_angle=0.0, C23=0.0, C45=0.0, Ce6=0.0,
+                 K12=10 * d.K12, K34=10 * d.K34, K45=10 * d.K45, K56=10 * d.K56)
+    plant = replace(PARAMS, drivetrain=dt)
+    e = ex.errors(ex.run_starts(plant, starts=1)[0], plant)
+    assert e["accepted"]
+    for name in ("keq", "inertia_isg", "gear_ratio", "inertia_ice"):
+        assert abs(e[name]) < 0.5, (name, e[name])

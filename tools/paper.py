@@ -87,6 +87,22 @@ def vpo_and_rate_sweeps(params):
     return vpo_rows, rate_rows
 
 
+def consistent_plants(params, seeds, workers=2) -> dict:
+    """Plants the ECU's 2-DOF model describes (more) exactly: the linear damper (one stage, so
+    the eq.-6 reduction has one Keq) and the 2-DOF-consistent plant (also no lash, no damping
+    the learning does not model — damper, mesh, ISG — and shafts 10× stiffer).  First start,
+    clean and over the noise seeds."""
+    d = params.drivetrain
+    linear = replace(d, K23_stage1=d.K23_stage2)
+    consistent = replace(linear, backlash_angle=0.0, C23=0.0, C45=0.0, Ce6=0.0,
+                         K12=10 * d.K12, K34=10 * d.K34, K45=10 * d.K45, K56=10 * d.K56)
+    out = {}
+    for name, dt in (("linear damper", linear), ("2-DOF-consistent", consistent)):
+        p = replace(params, drivetrain=dt)
+        out[name] = {"clean": sweep([p], [0], 0.01, False, 1), "noisy": sweep([p], seeds, 0.01, True, workers)}
+    return out
+
+
 def learning_experiment(params):
     """Figs. 13/14, Table 3: all four parameters 20 % off, then learned."""
     true_model = ex.observer_model(params)
@@ -132,6 +148,7 @@ def main(argv=None) -> int:
         "observers_noisy": ex.observer_rmse(params, ex.observer_model(params), disturbances=replace(NOISE, seed=1)),
         "fig8": fixed_parameter_rmse(params),
         "learning": learning_experiment(params),
+        "consistent": consistent_plants(params, seeds, args.workers),
     }
     default["vpo"], default["rate"] = vpo_and_rate_sweeps(params)
     from tools.paper_report import render, summary_rows

@@ -60,6 +60,11 @@ def summary_rows(results, default):
         rows.append((label, truth, f"{_f(mean)} / {_f(mx)}{suffix}{unit} ({n}/{total})",
                      (f"≤ {lim_mean}" + (f" mean, ≤ {lim_max} max" if lim_max else "")) if lim_mean else "–",
                      paper, ", ".join(verdict)))
+    if "consistent" in default:
+        clean = default["consistent"]["2-DOF-consistent"]["clean"]
+        worst = max(_stats(clean, k)[1] for k in ("keq", "inertia_isg", "gear_ratio", "inertia_ice"))
+        rows.append(("learned parameters, 2-DOF-consistent plant, clean (max of the four)", "eq. 6",
+                     f"{_f(worst)} %", "≤ 0.5", "–", _met(worst, 0.5)))
     lr = default["learning"]
     within = 100.0 * (lr["learned_rmse"] / lr["true_rmse"] - 1.0)
     rows.append(("RMSE after learning from 20 % off vs true params", "RMSE with true parameters",
@@ -158,6 +163,22 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
             mean, mx, n, total = _stats(rows, key)
             cells.append(f"{_f(mean)} / {_f(mx)}" + (f" ({n}/{total})" if n < total else ""))
         L.append(f"| {name} | " + " | ".join(cells) + " |")
+    if "consistent" in default:
+        L += ["", "Plants the 2-DOF model describes more exactly (default drivetrain otherwise; first start; "
+              "noisy: mean / max over the seeds):", "",
+              "| plant | run | Keq % | J_ISG % | i % | J_ICE % | natural freq vs eigen % | RMSE % of peak |",
+              "|---|---|---|---|---|---|---|---|"]
+        for name, runs in default["consistent"].items():
+            for run, rows in runs.items():
+                cells = []
+                for key in ("keq", "inertia_isg", "gear_ratio", "inertia_ice", "natural_vs_eigen", "rmse_pct_of_peak"):
+                    mean, mx, n, total = _stats(rows, key)
+                    cells.append(_f(mean, 3) if total == 1 else f"{_f(mean)} / {_f(mx)}" + (f" ({n}/{total})" if n < total else ""))
+                L.append(f"| {name} | {run} | " + " | ".join(cells) + " |")
+        L += ["", "Linear damper: K23 stage 1 = stage 2, so Keq has one value and the eq.-6 reduction is exact "
+              "for the damper.  2-DOF-consistent: also no gear lash, none of the dampings the learning does "
+              "not model (damper, mesh, ISG), and the shafts 10× stiffer, so the plant is the 2-DOF model "
+              "up to its high-frequency shaft modes."]
     L += ["", "(n/N): results reported for n of N starts; the others were rejected with a named reason "
           "(see the ECU's `reasons`).  Where a target is not met the summary says by how much; the "
           "known causes are documented in ecu/analysis.py and ecu/learning.py (50 Hz: the kernel "
