@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 
+from ecu.service import SEND_OFFSET_S
 from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import Drivetrain
 
@@ -14,7 +15,8 @@ def _window_rmse(frames, t0, t1):
     est = [(t, v["DamperTorqueEst"]) for t, v in frames["EcuTorqueEstimate"] if t0 <= t <= t1]
     tt = np.array([t for t, _ in truth])
     tv = np.array([v for _, v in truth])
-    idx = np.clip(np.searchsorted(tt, [t for t, _ in est]) - 1, 0, len(tt) - 1)
+    # the newest truth frame the ECU had: it drains at the tick's deadline, sends SEND_OFFSET_S later
+    idx = np.clip(np.searchsorted(tt, [t - SEND_OFFSET_S for t, _ in est]) - 1, 0, len(tt) - 1)
     err = np.array([v for _, v in est]) - tv[idx]
     return float(np.sqrt(np.mean(err ** 2))), float(np.max(np.abs(tv)))
 

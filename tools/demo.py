@@ -75,8 +75,11 @@ def evaluate(report: dict, frames: dict, describe: dict) -> dict:
                                  f_max=min(cfg.f_max_hz, 0.74 * fs / 2), detrend=cfg.detrend)
         truth.update(resonance_frequency_hz=res.frequency_hz, resonance_amplitude_nm=res.amplitude,
                      band_hz=list(res.band_hz), peak_damper_torque_nm=float(np.max(np.abs(torque))))
-        if est_rows:   # each estimate against the truth frame just before it (20 ms vs 10 ms)
-            te = np.array([t for t, _ in est_rows])
+        if est_rows:
+            # each estimate against the newest truth frame the ECU had when it estimated: the
+            # ECU drains its input at the tick's deadline and sends SEND_OFFSET_S later
+            from ecu.service import SEND_OFFSET_S
+            te = np.array([t for t, _ in est_rows]) - SEND_OFFSET_S
             idx = np.clip(np.searchsorted(ts, te) - 1, 0, len(ts) - 1)
             err = np.array([v["DamperTorqueEst"] for _, v in est_rows]) - torque[idx]
             truth["damper_torque_rmse_nm"] = float(np.sqrt(np.mean(err ** 2)))
