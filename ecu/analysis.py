@@ -23,7 +23,11 @@ class AnalysisConfig:
     f_min_hz: float = 5.0
     f_max_hz: float = 30.0            # drivetrain modes lie in 5…25 Hz; capped at 0.74 × Nyquist too
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
-    stage2_margin: float = 1.3         # ISG rows need |T̂| > margin·K1·θd (damper stage 2)
+    # ISG rows need |T̂| > margin·K1·θd (stage 2) or < K1·θd/margin (stage 1): the band around
+    # the stage boundary is left out.  1.1 (was 1.3: a stiff damper that stays in stage 1 while
+    # cranking kept 12 rows): 15 drivetrains, clean natural frequency 0.39/2.22 → 0.36/0.95 %
+    # (mean/max), noisy (20 seeds) 1.61 → 1.51 % with 266 instead of 221 of 300 starts accepted
+    stage2_margin: float = 1.1
     skip_after_take_up_s: float = 0.0
     stage1_min_nm: float = 40.0        # stage-1 rows: teeth loaded (clear of the lash) …
     fit_damping: bool = False

@@ -88,13 +88,15 @@ def test_learning_recovers_a_2dof_consistent_plant_within_half_a_percent():
     base = PlantParams()
     red = reduce_to_2dof(base.drivetrain)
     tiny = 1e-3
+    # eq. 6 has no damping: the damper's C23 goes too (kept, it biases J_ISG by −0.5…−0.6 %;
+    # without it, measured Keq −0.21, i −0.001, J_ISG −0.02, J_ICE +0.18 %)
     dt = replace(base.drivetrain, J1=red.inertia_ice - tiny, J2=tiny, J3=tiny, J4=tiny, J5=tiny,
                  J6=red.inertia_isg - 3 * tiny / 2.1 ** 2 - tiny, backlash_angle=1e-9,
-                 K23_stage1=base.drivetrain.K23_stage2, Ce6=0.0, C12=0.1, C34=0.1, C45=0.1, C56=0.1)
+                 K23_stage1=base.drivetrain.K23_stage2, Ce6=0.0, C12=0.1, C23=0.0, C34=0.1, C45=0.1, C56=0.1)
     truth = reduce_to_2dof(dt)
     model = DrivetrainModel(keq=truth.keq, gear_ratio=truth.gear_ratio, inertia_isg=truth.inertia_isg,
                             inertia_ice=truth.inertia_ice, backlash_angle=1e-9,
-                            damper_stiffness_stage1=1600.0)
+                            damper_stiffness_stage1=1600.0, damper_damping=0.0)
     reports = [e for e in _pipeline_run(replace(base, drivetrain=dt), model) if isinstance(e, StartReport)]
     lr = reports[0].analysis.learning
     assert lr.accepted, lr.reason

@@ -187,7 +187,7 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
                    "a lost speed is an unknown (its ESKF estimate is ~0.6 rad/s off), so each loss adds an angle-offset "
                    "unknown to the ISG-side regression; those offsets absorb the slow part of the twist, and with it the "
                    "ISG torque's variation that fixes the scale of J_ISG and Keq (in-process, 20 seeds × 2 starts: "
-                   "Keq 4.0 % mean |error|, J_ISG 4.1 %, J_ICE 3.3 %, natural frequency 0.45 %)")
+                   "Keq 3.1 % mean |error|, J_ISG 3.3 %, J_ICE 2.6 %, natural frequency 0.48 %)")
         if STRICT:
             pytest.fail(message)
         pytest.xfail(message)
