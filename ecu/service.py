@@ -116,17 +116,23 @@ class EcuService:
                 self.pipeline.model, self.pipeline.analysis_config)
 
     # ---- output ------------------------------------------------------------------------
-    def _send(self, name: str, signals: dict) -> None:
+    def _encode(self, name: str, signals: dict) -> can.Message | None:
         try:
-            self.bus.send(self.enc[name].frame(signals))
-        except (can.CanError, OSError, ValueError):
+            return self.enc[name].frame(signals)
+        except ValueError:
             self.send_errors += 1
+            return None
 
-    def _send_frame(self, msg: can.Message) -> None:
+    def _send_frame(self, msg: can.Message | None) -> None:
+        if msg is None:
+            return
         try:
             self.bus.send(msg)
         except (can.CanError, OSError, ValueError):
             self.send_errors += 1
+
+    def _send(self, name: str, signals: dict) -> None:
+        self._send_frame(self._encode(name, signals))
 
     def _send_results(self, report: StartReport) -> None:
         a = report.analysis
@@ -197,23 +203,15 @@ class EcuService:
             for event in self.pipeline.feed(sample):
                 self._handle(event)
 
-    def _periodic_frames(self) -> list[can.Message]:
-        """The cyclic frames of the next tick, encoded now: EcuTorqueEstimate every tick,
-        EcuStatus every 100 ms, with the state this tick leaves."""
+    def _send_cyclic(self) -> None:
+        """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
         valid = 0 if self.timed_out or not self.pipeline.estimating else 1
-        frames = [(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
+        self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
                                              "DisturbanceEst": self.pipeline.eskf.disturbance,
-                                             "EstimateValid": valid})]
+                                             "EstimateValid": valid})
         if self.slot % max(1, round(0.1 / self.tick_s)) == 0:      # on the schedule's grid, so
-            # skipped ticks (below) do not shift EcuStatus's 100 ms phase
-            frames.append((dbc.ECU_STATUS, self._status_signals()))
-        out = []
-        for name, signals in frames:
-            try:
-                out.append(self.enc[name].frame(signals))
-            except ValueError:
-                self.send_errors += 1
-        return out
+            # skipped ticks (run()) do not shift EcuStatus's 100 ms phase
+            self._send(dbc.ECU_STATUS, self._status_signals())
 
     def tick(self, now: float, send_at: float | None = None) -> None:
         """One tick: receive and estimate; send the cyclic frames at `send_at` (clock of `now`;
@@ -227,8 +225,7 @@ class EcuService:
                 t0 = self._clock()
                 self._sleep(wait)
                 self.waited_s = self._clock() - t0    # idle, not the tick's cost
-        for msg in self._periodic_frames():
-            self._send_frame(msg)
+        self._send_cyclic()
         for event in self.pipeline.complete_analysis():
             self._handle(event)
         self.ticks += 1
