@@ -19,8 +19,8 @@ Corrections to the paper, each selectable so that its variant stays comparable:
   interval (Δφ/Ts).  Two interval-integral states ξ̇ = ω make y_k = (1/Ts)·∫ω dt exact.  At 50 Hz
   a 14.5 Hz oscillation reads 13 % smaller and 10 ms late as a mean; `"point"` is the paper's.
 * `DrivetrainModel.chain="piecewise"` (default) vs the paper's `"linear"`; the piecewise chain
-  carries the damper's viscous torque C·θ̇ in stage 2 (`damped`), the plant's true damper
-  torque does too.
+  carries the damper's viscous torque C·θ̇ while the teeth are in contact (`damped`), as the
+  plant's true damper torque does.
 Covariance update in Joseph form, symmetrised.
 
 Tuning (tools/paper.py --tune; default drivetrain, 100 Hz, three consecutive starts, damper-
@@ -67,14 +67,14 @@ class EskfTuning:
 
 
 def damped(model: DrivetrainModel, slope: float) -> bool:
-    """Whether the damper's viscous term C·θ̇ enters on a chain segment: in damper stage 2 only.
-    In the gap there is no torque; in stage 1, just after the teeth close, the chain's twist rate
-    ω_ICE − ω_ISG/i is the mesh's closing speed rather than the damper's, and C times it
-    overshoots the impact (default start, first contact samples: −14.0 / −48.2 N·m estimated vs
-    −11.3 / −43.9 true, −9.4 / −45.7 undamped), which moves the resonance peak by +1.3 %.
-    15-drivetrain sweep, clean: RMSE 1.12 % of peak undamped, 0.91 % damped everywhere in contact,
-    0.96 % stage 2 only; resonance vs true peak max 1.00 / 1.31 / 0.35 %."""
-    return model.chain == "piecewise" and slope >= model.keq * (1 - 1e-9)
+    """Whether the damper's viscous term C·θ̇ enters on a chain segment: wherever the teeth are in
+    contact (in the gap the chain carries no torque).  15-drivetrain sweep (clean / 20 noise
+    seeds): damper-torque RMSE 1.12 / 1.86 % of the peak undamped, 0.96 / 1.75 % damped in stage
+    2 only, 0.91 / 1.65 % in both stages.  The resonance search uses the elastic part alone
+    (`Eskf.spring_torque`); with C·θ̇ in it, the stage-1 term overshoots the impact as the teeth
+    close (the chain's twist rate is then the mesh's closing speed) and moved the default start's
+    peak by +1.3 %."""
+    return model.chain == "piecewise" and slope > 0
 
 
 def segment_model(model: DrivetrainModel, slope: float, offset: float):

@@ -26,9 +26,9 @@ def clean():
 
 def test_clean_start_meets_the_targets(clean):
     e = ex.errors(clean, PARAMS)
-    assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.01 (target 0.5 mean / 1 max)
+    assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.02 (target 0.5 mean / 1 max)
     assert abs(e["natural_vs_eigen"]) < 0.5                   # measured 0.06 (paper 1.1)
-    assert e["rmse_pct_of_peak"] < 1.0                        # measured 0.74 (target 1.0; paper 2.08 N·m)
+    assert e["rmse_pct_of_peak"] < 1.0                        # measured 0.76 (target 1.0; paper 2.08 N·m)
     assert abs(e["keq"]) < 1.5                                # measured 0.34 (paper 3.06)
     assert abs(e["inertia_isg"]) < 1.5                        # measured 0.59 (paper 1.37)
     assert abs(e["gear_ratio"]) < 0.02                        # measured 0.001 (paper 0.05)

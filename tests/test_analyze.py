@@ -327,7 +327,7 @@ def test_foreign_dbc_phase_shifted_motor(log2, ref2, tmp_path):
 def test_foreign_dbc_slower_engine_message(log2, ref2, tmp_path):
     """Engine speed every 20 ms: each sample takes the latest engine frame (held for one motor
     cycle).  Measured: both starts found, the learning sees a staircase engine speed and rejects
-    its parameters as too uncertain; resonance +3.4 / +10.7 % (the damper's viscous term C·θ̇
+    its parameters as too uncertain; resonance +2.3 / +10.4 % (the damper's viscous term C·θ̇
     takes the staircase's steps at face value; without it +0.2 / +2.3 %; leaving the held
     samples out as lost instead gives +8.8 / +21 %)."""
     ref = ref2
