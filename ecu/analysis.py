@@ -28,10 +28,17 @@ class AnalysisConfig:
     # cranking kept 12 rows): 15 drivetrains, clean natural frequency 0.39/2.22 → 0.36/0.95 %
     # (mean/max), noisy (20 seeds) 1.61 → 1.51 % with 266 instead of 221 of 300 starts accepted
     stage2_margin: float = 1.1
-    skip_after_take_up_s: float = 0.0
     stage1_min_nm: float = 40.0        # stage-1 rows: teeth loaded (clear of the lash) …
     fit_damping: bool = False
-    prefilter_passes: int = 0          # binomial low-pass passes on the regression (learning.prefilter)  # ISG rows start this long after the first stage-2 sample
+    # the damper's viscous torque C·θ̇ (design datum DrivetrainModel.damper_damping) as a known
+    # term of the ISG-side regression: J_ISG·ω̇_ISG = T_ISG + (T_el(θ) + C·θ̇)/i.  Left out, the
+    # ±27 N·m it carries at the default start's peak twist rate is model error that the blocks'
+    # intercepts absorb unevenly.  15 drivetrains, mean |error| clean Keq 0.67 → 0.53 %, J_ISG
+    # 1.00 → 0.62 %; 20 noise seeds each: Keq 3.07 → 2.89 %, J_ISG 2.55 → 2.44 %, J_ICE 4.24 →
+    # 4.06 %; default plant with 10 % of the input frames lost (8 seeds × 2 starts) Keq 4.5 → 1.6 %,
+    # J_ISG 4.2 → 1.3 %.  It moves i by +0.004 % on the default plant (the sweep's i error is
+    # 0.004-0.005 % either way), and the ESKF is that sensitive to i: see README, method notes.
+    known_damper_damping: bool = True
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
     max_fn_vs_peak: float = 0.4        # |f_n − f_peak|/f_peak above this: inconsistent, reject
@@ -98,6 +105,9 @@ def _rows(mask: np.ndarray) -> np.ndarray:
     return mask[:-2] & mask[1:-1] & mask[2:]
 
 
+MAX_CORRECTION_SIGMA = 0.5   # rad/s: about the ESKF fill's own error for a lost engine speed (0.6)
+
+
 def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:
     bounds = config.bounds
     d = max(1, round(config.learn_interval_s / window.ts))
@@ -105,12 +115,11 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     m_e, m_i, u = (_block_mean(v, d) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
     fired = _block_any(window.fired, d)
     lost_e, lost_i = (_block_any(v, d) for v in window.lost())
-    lost = lost_e | lost_i
     unfired = ~fired
-    # data a kernel row k needs: the ISG speed and torque at k and k+1 (the differenced speed and
-    # ū); a lost engine speed only offsets later angles (learning.step_columns)
-    has_isg = ~lost_i[1:-1] & ~lost_i[2:]
-    has_both = has_isg & ~lost_e[1:-1] & ~lost_e[2:]
+    # Lost samples keep their rows: the errors of their estimates are unknowns of the regressions
+    # (learning.lost_isg_columns, learning.step_columns, fit_engine_side).  has_both: rows with
+    # every value measured (the chain-damping fit, and the count of J_ICE's data).
+    has_both = ~lost_i[1:-1] & ~lost_i[2:] & ~lost_e[1:-1] & ~lost_e[2:]
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
     # Rows on the driving flank in either damper stage, chosen from the shaft torque the ISG
     # side implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
@@ -120,6 +129,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # Pass 1 uses the nominal J_ISG, i, Keq; later passes the estimates, until the rows settle.
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
+    c_known = model.damper_damping if config.known_damper_damping else 0.0
     th = std = cond = None
     previous = None
     for _ in range(6):
@@ -130,7 +140,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         stage1 = unfired & (load > config.stage1_min_nm) & (load < t_b / config.stage2_margin)
         k1, k2 = model.damper_stiffness_stage1, model.damper_stiffness_stage2
         rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
-        r2, r1 = _rows(stage2) & has_isg, _rows(stage1) & has_isg
+        r2, r1 = _rows(stage2), _rows(stage1)
         rows_isg = r1 | r2
         weight = np.where(r1, rho, 1.0)
         if previous is not None and np.array_equal(rows_isg, previous):
@@ -139,52 +149,90 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         if rows_isg.sum() < bounds.min_rows:
             return LearningResult(False, f"too few loaded samples while cranking "
                                          f"(stage 2: {int(r2.sum())}, stage 1: {int(r1.sum())})")
-        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u, rows_isg & (has_both if config.fit_damping else True),
-                                              damping=config.fit_damping, stiffness_weight=weight, lost=lost)
+        # T_ISG + C·θ̇/i, θ̇ = ω_ICE − ω_ISG/i with this pass's i (known to ~0.01 % after pass 1)
+        u_fit = u + (c_known / ratio) * (m_e - m_i / ratio)
+        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u_fit, rows_isg & (has_both if config.fit_damping else True),
+                                              damping=config.fit_damping, stiffness_weight=weight,
+                                              lost=lost_e, lost_isg=lost_i)
         j_isg, alpha, beta = th[0], th[1], th[2]
         if not (alpha > 0 and beta > 0 and j_isg > 0):
             return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
                                   % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
         ratio, keq_est = alpha / beta, alpha * alpha / beta
-    j_isg, alpha, beta, _, gamma, delta = th
-    if not config.fit_damping:
-        gamma = fit_chain_damping(ts, m_e, m_i, u, th, (r2 if r2.sum() >= bounds.min_rows else rows_isg) & has_both) \
-            / (alpha / beta)
-        delta = gamma / (alpha / beta)
-    ratio, keq = alpha / beta, alpha * alpha / beta
+    lo, hi = config.engine_rows_rpm
+    rpm = m_e * 60 / (2 * math.pi)
     # unfired rows; the compression harmonics are functions of the (known) crank angle, so they
     # need no Nyquist limit (the kernel's sinc² attenuation is modelled), but each order costs two
     # unknowns: use the most orders the rows support (50 Hz: 11 rows → orders 2 and 4)
-    lo, hi = config.engine_rows_rpm
-    rpm = m_e * 60 / (2 * math.pi)
-    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi)) & has_both
+    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
     orders = tuple(config.compression_orders)
-    while len(orders) > 1 and rows_ice.sum() < 3 + 2 * len(orders) + 4:
+    # each lost engine speed costs the engine rows one unknown, each lost ISG sample two
+    touching = lambda lost, lo_r, hi_r: sum(bool(rows_ice[max(j + lo_r, 0):max(j + hi_r, 0)].any())
+                                            for j in np.flatnonzero(lost))
+    rows_ice_effective = int(rows_ice.sum()) - touching(lost_e, -2, 0) - 2 * touching(lost_i, -3, 1)
+    while len(orders) > 1 and rows_ice_effective < 3 + 2 * len(orders) + 4:
         orders = orders[:-1]
-    if rows_ice.sum() < 3 + 2 * len(orders) + 4:
+    # A lost engine speed inside the ISG rows is an angle offset the ISG side cannot pin down (it
+    # looks like a change of the chain's offset, and 0.1 rad/s of it moves Keq by ~1 %).  The
+    # summed equation, where the speed itself enters, estimates it (fit_engine_side: 0.03 rad/s
+    # rms against the ESKF fill's 0.60; 0.06 with ISG frames lost too); the ISG side is refitted
+    # with the corrected speeds and each correction's σ as a prior on its offset.
+    if not config.fit_damping and rows_ice_effective >= 3 + 2 * len(orders) + 4 \
+            and (lost_e[1:-1][rows_isg].any() or lost_e[2:][rows_isg].any()):
+        for _ in range(2):
+            _, _, (correction, sigma) = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, orders,
+                                                        lost_engine=lost_e, lost_isg=lost_i)
+            # only what the summed equation pins down better than the ESKF's fill did
+            usable = (sigma < MAX_CORRECTION_SIGMA) & (np.abs(correction) < 5 * MAX_CORRECTION_SIGMA)
+            correction, sigma = np.where(usable, correction, 0.0), np.where(usable, sigma, math.inf)
+            m_e_fit = m_e + correction
+            u_fit = u + (c_known / ratio) * (m_e_fit - m_i / ratio)
+            (th, std, cond), n_isg = fit_isg_side(ts, m_e_fit, m_i, u_fit, rows_isg, stiffness_weight=weight,
+                                                  lost=lost_e, lost_isg=lost_i, lost_sigma=sigma)
+            j_isg, alpha, beta = th[0], th[1], th[2]
+            if not (alpha > 0 and beta > 0 and j_isg > 0):
+                return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
+                                      % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
+            ratio = alpha / beta
+        m_e = m_e_fit
+    j_isg, alpha, beta, _, gamma, delta = th
+    if not config.fit_damping:
+        # the damping the data show beyond the known C
+        gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th,
+                                             (r2 if r2.sum() >= bounds.min_rows else rows_isg) & has_both)) \
+            / (alpha / beta)
+        delta = gamma / (alpha / beta)
+    ratio, keq = alpha / beta, alpha * alpha / beta
+    if rows_ice_effective < 3 + 2 * len(orders) + 4:
         # not enough unfired data: J_ICE is left to the resonance peak
         return LearningResult(False, f"too few unfired samples between {lo:.0f} and {hi:.0f} rpm "
-                                     f"({int(rows_ice.sum())}) for J_ICE", keq, ratio, j_isg, math.nan,
+                                     f"({rows_ice_effective}) for J_ICE", keq, ratio, j_isg, math.nan,
                               std_errors=dict(std), rows_isg=n_isg, condition=cond, ice_method="none")
-    (th2, std2, cond2), n_ice = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, orders)
+    (th2, std2, cond2), n_ice, _ = fit_engine_side(ts, m_e, m_i, u, j_isg, ratio, rows_ice, orders,
+                                                   lost_engine=lost_e, lost_isg=lost_i)
     j_ice, engine_damping = th2[0], th2[2]
     std = {**std, **std2}
     fn, zeta = two_dof_mode(keq, ratio, j_isg, max(j_ice, 1e-12), shaft_damping=gamma * ratio,
                             isg_damping=delta - gamma / ratio, engine_damping=max(engine_damping, 0.0))
     values = {"keq": keq, "gear_ratio": ratio, "inertia_isg": j_isg, "inertia_ice": j_ice}
-    reason = None
+    reason = _rejection(values, std, max(cond, cond2), bounds)
+    return LearningResult(reason is None, reason, keq, ratio, j_isg, j_ice, fn, zeta, std,
+                          n_isg, n_ice, max(cond, cond2))
+
+
+def _rejection(values: dict, std: dict, condition: float, bounds: LearningBounds) -> str | None:
+    """Why a learned set is not to be used (outside the plausible range, too uncertain, an
+    ill-conditioned regression; a missing or NaN standard error counts as too uncertain), or None."""
     for name, value in values.items():
         lo_b, hi_b = getattr(bounds, name)
         if not (math.isfinite(value) and lo_b <= value <= hi_b):
-            reason = f"{name} = {value:.4g} outside the plausible range [{lo_b:g}, {hi_b:g}]"
-            break
-        if std[name] > bounds.max_relative_std * abs(value):
-            reason = f"{name} too uncertain (±{100 * std[name] / abs(value):.1f} %)"
-            break
-    if reason is None and max(cond, cond2) > bounds.max_condition:
-        reason = f"ill-conditioned regression (condition {max(cond, cond2):.2g})"
-    return LearningResult(reason is None, reason, keq, ratio, j_isg, j_ice, fn, zeta, std,
-                          n_isg, n_ice, max(cond, cond2))
+            return f"{name} = {value:.4g} outside the plausible range [{lo_b:g}, {hi_b:g}]"
+        sigma = std.get(name, math.inf)
+        if not sigma <= bounds.max_relative_std * abs(value):
+            return f"{name} too uncertain (±{100 * sigma / abs(value):.1f} %)"
+    if not condition <= bounds.max_condition:
+        return f"ill-conditioned regression (condition {condition:.2g})"
+    return None
 
 
 def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) -> LearningResult:
@@ -196,9 +244,14 @@ def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) ->
     if not denom > 0:
         return lr
     j_ice = 1.0 / denom
+    # the ISG side's own checks first (its set was not checked: learn stopped at the engine side)
+    values = {"keq": lr.keq, "gear_ratio": lr.gear_ratio, "inertia_isg": lr.inertia_isg}
+    reason = _rejection(values, lr.std_errors, lr.condition, config.bounds)
     lo_b, hi_b = config.bounds.inertia_ice
-    accepted = lo_b <= j_ice <= hi_b
-    return LearningResult(accepted, None if accepted else f"inertia_ice = {j_ice:.4g} implausible",
+    if reason is None and not lo_b <= j_ice <= hi_b:
+        reason = f"inertia_ice = {j_ice:.4g} implausible"
+    accepted = reason is None
+    return LearningResult(accepted, reason,
                           lr.keq, lr.gear_ratio, lr.inertia_isg, j_ice, f_peak, math.nan,
                           lr.std_errors, lr.rows_isg, 0, lr.condition, "resonance peak")
 

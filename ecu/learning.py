@@ -10,10 +10,12 @@ regression does not identify (J_ISG, α, β); and central differences of 50 Hz s
 ~25 % of ẍ at 14.5 Hz (a least-squares run that way recovers only 50-76 % of Keq).  Instead we
 apply the exact triangle kernel Λ_k (the second difference of the angle) to the ISG equation
 J_ISG·ω̇_ISG = T_ISG + T_shf/i, which turns it into an identity between sampled quantities:
-    J_ISG·(m_I[k+1] − m_I[k])/T = ½(u[k] + u[k+1]) + α·Ā_E[k] − β·Ā_I[k] + c + γ·m̄_E[k] − δ·m̄_I[k]
+    J_ISG·(m_I[k+1] − m_I[k])/T = ū[k] + α·Ā_E[k] − β·Ā_I[k] + c + γ·m̄_E[k] − δ·m̄_I[k]
 with α = Keq/i, β = Keq/i², Ā = (a[k−1] + 10·a[k] + a[k+1])/12 (the kernel average of an angle,
-exact for cubics), m̄ = ½(m[k] + m[k+1]), c the chain's offset (initial twist, lash flank,
-damper stage-2 offset) and γ, δ the chain and ISG dampings.  No differentiation of noisy
+exact for cubics), ū the kernel average of the torque from its interval means
+(interval_kernel_mean), m̄ = ½(m[k] + m[k+1]), c the chain's offset (initial twist, lash flank,
+damper stage-2 offset) and γ, δ the chain and ISG dampings (the damper's own C·θ̇ is known
+design data and enters with ū: ecu.analysis, AnalysisConfig.known_damper_damping).  No differentiation of noisy
 speeds beyond one difference, no bias at 14.5 Hz (the kernel is applied to both sides).  Only
 rows where the chain stays in one segment (damper stage 2, teeth on the driving flank) enter,
 so the chain law is affine there.
@@ -68,8 +70,14 @@ class LearningBounds:
     min_rows: int = 12
 
 
-def _lstsq(x: np.ndarray, y: np.ndarray):
-    """Column-scaled least squares: (θ, covariance of θ, condition number of the scaled X)."""
+def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
+    """Column-scaled least squares: (θ, covariance of θ, condition number of the scaled X).
+
+    adjacent[q] (rows that are sums of adjacent samples' rows, row_operator): rows q and q+1
+    share a sample, so their residuals correlate (ρ = ½ for white noise); the covariance is then
+    the sandwich (XᵀX)⁻¹·XᵀΩX·(XᵀX)⁻¹ with Ω = σ²(I + ρ̂·(S + Sᵀ)), ρ̂ the residuals' own lag-1
+    correlation over adjacent rows (in [−½, ½]).  (tests/test_learning.py checks it against a
+    Monte Carlo of white noise.)"""
     if x.shape[0] == 0:
         n = x.shape[1]
         return np.full(n, math.nan), np.full((n, n), math.inf), math.inf
@@ -81,10 +89,51 @@ def _lstsq(x: np.ndarray, y: np.ndarray):
     resid = y - xs @ theta_s
     sigma2 = float(resid @ resid) / max(len(y) - x.shape[1], 1)
     try:
-        cov = np.linalg.inv(xs.T @ xs) * sigma2 / np.outer(scale, scale)
+        inv = np.linalg.inv(xs.T @ xs)
     except np.linalg.LinAlgError:
-        cov = np.full((x.shape[1], x.shape[1]), math.inf)
-    return theta_s / scale, cov, cond
+        return theta_s / scale, np.full((x.shape[1], x.shape[1]), math.inf), cond
+    cov = inv * sigma2
+    if adjacent is not None and np.any(adjacent):
+        adj = np.asarray(adjacent, bool)
+        rho = float(np.sum(resid[:-1][adj] * resid[1:][adj]) / max(float(resid @ resid), 1e-300))
+        rho = min(max(rho, -0.5), 0.5)
+        cross = xs[:-1][adj].T @ xs[1:][adj]
+        cov = inv @ (xs.T @ xs + rho * (cross + cross.T)) @ inv * sigma2
+    return theta_s / scale, cov / np.outer(scale, scale), cond
+
+
+# Sum adjacent rows before solving: the plant's next mode (249 Hz, the crankshaft) is excited
+# by the teeth's impact at crank start and aliases to 49 Hz in 100 Hz interval means, so the
+# residuals of both equations alternate in sign from row to row (±3 N·m in the ISG equation,
+# ±7 N·m in the summed one, decaying over the crank).  r + (r+1) has a zero at the Nyquist
+# frequency and keeps the drivetrain mode (×cos(πf/fs) = 0.90 at 14.5 Hz); both sides get it, so
+# the equations stay exact.
+# Used for the summed (engine-side) equation only: on the ISG side, 15 drivetrains × 20 noise
+# seeds, the starts learned either way gave Keq 2.93 → 3.22 % mean |error| with pairs (J_ISG
+# 2.44 → 2.46, J_ICE unchanged), while pairs on the engine side alone took J_ICE 4.10 → 3.61 %
+# (clean 0.63 → 0.41 %) and the lost engine speeds' estimates from 0.10 to 0.03 rad/s rms.
+
+
+class RowOperator:
+    """Map a per-row array (n or n×p) to the regression's rows: the selected rows, or with `pairs`
+    the sums of adjacent selected rows (r, r+1); `adjacent` says which result rows share a
+    sample (for _lstsq's covariance), None for plain rows."""
+
+    def __init__(self, sel, pairs: bool):
+        self.sel = np.asarray(sel, bool)
+        self.pairs = pairs
+        self.both = self.sel[:-1] & self.sel[1:]
+        self.adjacent = np.diff(np.flatnonzero(self.both)) == 1 if pairs else None
+
+    def __call__(self, a):
+        a = np.asarray(a)
+        if not self.pairs:
+            return a[self.sel]
+        return a[:-1][self.both] + a[1:][self.both]
+
+
+def row_operator(sel, pairs: bool = False) -> RowOperator:
+    return RowOperator(sel, pairs)
 
 
 def _std(jacobian: np.ndarray, cov: np.ndarray) -> float:
@@ -108,6 +157,20 @@ def kernel_average(a: np.ndarray) -> np.ndarray:
     return (a[:-2] + 10.0 * a[1:-1] + a[2:]) / 12.0
 
 
+def interval_kernel_mean(u: np.ndarray) -> np.ndarray:
+    """Triangle-kernel average at t_k (k = 1…n−2) of a signal given as interval means u[k] over
+    (t_{k−1}, t_k]: (−u[k−1] + 13·u[k] + 13·u[k+1] − u[k+2])/24, the cubic through the four
+    interval means integrated over (t_k − T/2, t_k + T/2]; the last row, lacking u[k+2], falls
+    back to ½(u[k] + u[k+1]).  The plain ½(u[k] + u[k+1]) is a boxcar, not the kernel: at 14.5 Hz
+    and 100 Hz it passes 0.867 of an oscillation where the kernel passes sinc²(ωT/2) = 0.932 (the
+    rule here 0.923), and the speed-controlled ISG torque oscillates at the drivetrain mode."""
+    u = np.asarray(u, float)
+    out = 0.5 * (u[1:-1] + u[2:])
+    if len(u) >= 4:
+        out[:-1] = (-u[:-3] + 13.0 * u[1:-2] + 13.0 * u[2:-1] - u[3:]) / 24.0
+    return out
+
+
 def _sinc2(x):
     out = np.ones_like(x)
     nz = np.abs(x) > 1e-9
@@ -115,7 +178,7 @@ def _sinc2(x):
     return out
 
 
-def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray) -> list[np.ndarray]:
+def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray, with_samples: bool = False) -> list:
     """Columns for the angle offsets that lost samples leave: a speed lost at sample j is an
     estimate, and its error δ shifts every later angle by T·δ, so in kernel rows the angle
     regressors carry δ·Λ(H_j), H_j the unit step at j: 1/12 in row j−1, 11/12 in row j, 1 after.
@@ -137,27 +200,70 @@ def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray) -> list[
             basis.append(col)
             full = np.zeros(n)
             full[rows] = col
-            out.append(full)
+            out.append((j, b, full) if with_samples else full)
     return out
 
 
+def lost_isg_columns(lost_isg: np.ndarray, sel: np.ndarray, ts: float, g_torque: float, g_angle: float,
+                     weight: np.ndarray) -> list[np.ndarray]:
+    """Columns for the errors of a lost ISG sample j's estimates (speed δ, torque ε) in the
+    ω̇_ISG-form rows (row r ↔ sample k = r+1, differencing m_I[k+1] − m_I[k]): δ enters rows
+    j−2 and j−1 through the difference (∓δ/T) and every later row through the ISG angle
+    (−g_β·w·T·δ·Λ(H_j)), ε rows j−3…j through ū (g_u·ε times interval_kernel_mean's weights).  The products with the
+    coefficients g_u = 1/J_ISG, g_β = β/J_ISG are taken from the previous solve (fit_isg_side
+    iterates).  Unlike a free angle offset, δ is tied to the rows around the loss, so the block
+    of rows keeps one intercept."""
+    n = len(lost_isg) - 2
+    out = []
+    for j in np.flatnonzero(lost_isg):
+        local = np.zeros(n)
+        for r, sign in ((j - 2, -1.0), (j - 1, 1.0)):
+            if 0 <= r < n:
+                local[r] = sign / ts
+        step = np.zeros(len(lost_isg))
+        step[j:] = 1.0
+        speed = local - g_angle * weight * ts * kernel_average(step)
+        impulse = np.zeros(len(lost_isg))
+        impulse[j] = 1.0
+        torque = g_torque * interval_kernel_mean(impulse)
+        out += [c for c in (speed, torque) if np.any(c[sel] != 0.0)]
+    return out
+
+
+def _independent(base: np.ndarray, extra: list[np.ndarray], rows) -> list[np.ndarray]:
+    """The columns of `extra` that add rank to `base` on the regression's rows (`rows`, a
+    row_operator; greedy, in order)."""
+    unit = lambda m: m / np.maximum(np.sqrt(np.sum(m * m, axis=0)), 1e-300)
+    kept, mat = [], unit(rows(base))
+    rank = np.linalg.matrix_rank(mat, tol=1e-8)
+    for col in extra:
+        trial = np.column_stack([mat, unit(rows(col)[:, None])])
+        r = np.linalg.matrix_rank(trial, tol=1e-8)
+        if r > rank:
+            kept.append(col)
+            mat, rank = trial, r
+    return kept
+
+
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
-                 stiffness_weight=None, lost=None):
+                 stiffness_weight=None, lost=None, lost_isg=None, iterations: int = 4, lost_sigma=None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
     standard errors of J_ISG, Keq and i, condition number), rows used.  `damping` adds the
     chain and ISG damping regressors γ·m̄_E − δ·m̄_I (nearly collinear with the angle terms
     over one crank: they make Keq and J_ISG scatter by ±8 % between starts; off by default).
-    lost[j] marks samples whose speeds are estimates (a frame lost): rows k need real ISG data
-    at k and k+1 (the caller's mask), and each lost sample adds an angle-offset unknown
-    (step_columns) instead of ending the block of rows.
+    Lost frames keep their rows.  lost[j]: the engine speed at j is an estimate; its error is an
+    angle offset for the later rows (step_columns), free, or bounded by lost_sigma[j] (rad/s, the
+    estimate's σ) through pseudo-rows.  lost_isg[j]: the ISG speed and torque at j are estimates;
+    their errors are unknowns tied to the rows around j (lost_isg_columns; iterated, since their
+    coefficients hold J_ISG and β).
     """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
     a_e = np.cumsum(m_e) * ts
     a_i = np.cumsum(m_i) * ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
-    u_bar = 0.5 * (u[1:-1] + u[2:])
+    u_bar = interval_kernel_mean(u)
     sel = np.asarray(rows_mask, bool)
     # the differenced speed (the noisy term) is the dependent variable, so speed noise does not
     # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
@@ -172,9 +278,52 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
     blocks = np.column_stack([block_indicators(sel & (w == v)) for v in np.unique(w[sel])]) \
         if sel.any() else block_indicators(sel)
-    steps = step_columns(np.asarray(lost, bool), blocks, sel) if lost is not None else []
-    x = np.column_stack(cols + [blocks] + steps)
-    g, cov, cond = _lstsq(x[sel], dm_i[sel])
+    steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
+    rows = row_operator(sel)
+    # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank
+    block_cols = _independent(np.column_stack(cols), list(blocks.T), rows) or [blocks[:, 0]]
+    base = np.column_stack(cols + block_cols)
+    step_cols = _independent(base, [c for _, _, c in steps], rows)
+    steps = [st for st in steps if any(st[2] is c for c in step_cols)]
+    x = np.column_stack([base] + step_cols) if step_cols else base
+    y = rows(dm_i)
+    g, cov, cond = _lstsq(rows(x), y)
+    prior = None
+    if lost_sigma is not None and steps and np.all(np.isfinite(g[:3])):
+        # a lost engine speed's estimate with a known σ_j (rad/s) bounds its angle offset: the step
+        # coefficient is g_α·w·T·δ_j, δ_j ~ N(0, σ_j²); pseudo-rows weigh it against the rows'
+        # residual σ (from the unconstrained solve)
+        resid = y - rows(x) @ g
+        sigma_rows = math.sqrt(float(resid @ resid) / max(len(y) - x.shape[1], 1))
+        first = x.shape[1] - len(steps)
+        prior = np.zeros((len(steps), x.shape[1]))
+        for q, (j, b, _) in enumerate(steps):
+            wb = float(np.max(w[sel & (blocks[:, b] > 0)]))
+            sig = abs(g[1]) * wb * ts * float(lost_sigma[j])
+            if math.isfinite(sig) and sig > 0:
+                prior[q, first + q] = sigma_rows / sig
+        prior = prior[np.any(prior != 0, axis=1)]
+        if len(prior):
+            g, cov, cond = _lstsq(np.vstack([rows(x), prior]), np.r_[y, np.zeros(len(prior))])
+        else:
+            prior = None
+
+    def solve(extra):
+        xs = rows(np.column_stack([x] + extra))
+        if prior is None:
+            return _lstsq(xs, y)
+        pr = np.zeros((len(prior), xs.shape[1]))
+        pr[:, :x.shape[1]] = prior
+        return _lstsq(np.vstack([xs, pr]), np.r_[y, np.zeros(len(pr))])
+
+    if lost_isg is not None and np.any(lost_isg) and np.all(np.isfinite(g[:3])):
+        for _ in range(iterations):
+            extra = _independent(x, lost_isg_columns(np.asarray(lost_isg, bool), sel, ts, g[0], g[2], w), rows)
+            g_new, cov, cond = solve(extra)
+            done = np.allclose(g_new[:3], g[:3], rtol=1e-6)
+            g = g_new
+            if done:
+                break
     j = 1.0 / g[0]
     gamma, delta = (g[3] * j, g[4] * j) if damping else (0.0, 0.0)
     theta = np.array([j, g[1] * j, g[2] * j, g[len(cols)] * j, gamma, delta])
@@ -198,39 +347,106 @@ def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, row
     sel = np.asarray(rows_mask, bool)
     a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
-    u_bar = 0.5 * (u[1:-1] + u[2:])
+    u_bar = interval_kernel_mean(u)
     resid = j * dm_i - u_bar - alpha * kernel_average(a_e) + beta * kernel_average(a_i)
     blocks = block_indicators(sel)
     if sel.sum() < blocks.shape[1] + 2:
         return 0.0                          # no rows to tell it (e.g. every other engine speed lost)
     twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
     x = np.column_stack([twist_rate, blocks])
-    g, _, _ = _lstsq(x[sel], resid[sel])
+    rows = row_operator(sel)
+    g, _, _ = _lstsq(rows(x), rows(resid))
     return float(g[0] * i)
 
 
 def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg, gear_ratio,
-                    rows_mask, orders=(2, 4, 6)):
-    """LS of J_ICE from the summed equations while unfired (see module doc)."""
+                    rows_mask, orders=(2, 4, 6), lost_engine=None, lost_isg=None, iterations: int = 4):
+    """LS of J_ICE from the summed equations while unfired (see module doc).
+
+    Lost samples (lost_engine / lost_isg: the speed, or the ISG speed and torque, are estimates)
+    keep their rows, with the estimates' errors as unknowns: a lost m_E[j] = estimate + δ_j enters
+    rows j−2 and j−1 through J_ICE·(±δ_j/T), their w̄ through the drag c1·δ_j/2 and every later
+    row through the crank angle of the compression harmonics (T·δ_j·Λ(H_j), linearised); a lost
+    ISG sample through i·J_ISG·(∓δ/T) and i·ε in ū.  The products with J_ICE, c1 and the
+    harmonics' coefficients come from the previous solve (first: the rows without losses).
+    Returns ((θ = [J_ICE, c0, c1, harmonics…], {"inertia_ice": σ}, condition), rows used,
+    (δ̂_E, σ_E) per sample in rad/s: the lost engine speeds' corrections, 0 and inf where none).
+    """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
     i = gear_ratio
+    n = len(m_e) - 2
+    sel = np.asarray(rows_mask, bool)
+    lost_e = np.zeros(len(m_e), bool) if lost_engine is None else np.asarray(lost_engine, bool)
+    lost_i = np.zeros(len(m_e), bool) if lost_isg is None else np.asarray(lost_isg, bool)
     a_e = np.cumsum(m_e) * ts
     dm_e = (m_e[2:] - m_e[1:-1]) / ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
-    u_bar = 0.5 * (u[1:-1] + u[2:])
     # y = −(i·J_ISG·ω̇_ISG − i·T_ISG) = J_ICE·ω̇_ICE − T_ICE.  (Making ω̇_ICE the dependent
     # variable instead was tried: J_ICE 1.7 % off without noise instead of 0.3 %, no gain with it.)
-    y = -(i * inertia_isg * dm_i - i * u_bar)
+    y = -(i * inertia_isg * dm_i - i * interval_kernel_mean(u))
     phi = kernel_average(a_e)
     w_bar = 0.5 * (m_e[1:-1] + m_e[2:])
     cols = [dm_e, -np.ones_like(dm_e), -w_bar]
-    for n in orders:
-        att = _sinc2(n * w_bar * ts / 2.0)
-        cols += [-np.sin(n * phi) * att, -np.cos(n * phi) * att]
+    atts = [_sinc2(k * w_bar * ts / 2.0) for k in orders]
+    for k, att in zip(orders, atts):
+        cols += [-np.sin(k * phi) * att, -np.cos(k * phi) * att]
     x = np.column_stack(cols)
-    sel = np.asarray(rows_mask, bool)
-    theta, cov, cond = _lstsq(x[sel], y[sel])
-    return (theta, {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}, cond), int(sel.sum())
+    p = x.shape[1]
+    touched = np.zeros(n, bool)                 # rows that hold a lost sample's value
+    for j in np.flatnonzero(lost_e | lost_i):
+        touched[max(j - 3, 0):min(j + 1, n)] = True
+    clean_rows = sel & ~touched
+    first = row_operator(clean_rows, pairs=True)
+    theta, cov, cond = _lstsq(first(x), first(y), first.adjacent)
+    delta = np.zeros(len(m_e))
+    sigma = np.full(len(m_e), math.inf)
+    near_e = [j for j in np.flatnonzero(lost_e) if sel[max(j - 2, 0):min(j, n)].any()]
+    near_i = [j for j in np.flatnonzero(lost_i) if sel[max(j - 3, 0):min(j + 1, n)].any()]
+    if not (near_e or near_i) or not np.all(np.isfinite(theta)):
+        return (theta, {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}, cond), int(clean_rows.sum()), \
+            (delta, sigma)
+    rows = row_operator(sel, pairs=True)
+    impulse = np.eye(len(m_e))
+    full, keep = theta, []
+    for _ in range(iterations):
+        j_ice, c1 = theta[0], theta[2]
+        dphase = np.zeros(n)                       # ∂(−T_ICE)/∂φ per row
+        for q, (k, att) in enumerate(zip(orders, atts)):
+            a_n, b_n = theta[3 + 2 * q], theta[4 + 2 * q]
+            dphase += k * (-a_n * np.cos(k * phi) + b_n * np.sin(k * phi)) * att
+        extra = []
+        for j in near_e:
+            col = np.zeros(n)
+            for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
+                if 0 <= r < n:
+                    col[r] += j_ice * sign / ts - 0.5 * c1
+            step = np.zeros(len(m_e))
+            step[j:] = 1.0
+            extra.append(col + dphase * ts * kernel_average(step))
+        for j in near_i:
+            col = np.zeros(n)
+            for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
+                if 0 <= r < n:
+                    col[r] = i * inertia_isg * sign / ts
+            extra += [col, -i * interval_kernel_mean(impulse[j])]
+        kept = _independent(x, extra, rows)
+        keep = [any(c is k for k in kept) for c in extra]
+        full, cov, cond = _lstsq(rows(np.column_stack([x] + kept)), rows(y), rows.adjacent)
+        if not np.all(np.isfinite(full[:p])):
+            break
+        done = np.allclose(full[:p], theta, rtol=1e-6)
+        theta = full[:p]
+        if done:
+            break
+    var = np.diag(cov)
+    index = np.cumsum(keep) - 1 + p                  # the solution's entry of each extra column
+    for q, j in enumerate(near_e):
+        if not keep[q]:
+            continue
+        d, v = full[index[q]], var[index[q]]
+        if math.isfinite(d) and math.isfinite(v):
+            delta[j], sigma[j] = d, math.sqrt(max(v, 0.0))
+    return (theta, {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}, cond), int(sel.sum()), (delta, sigma)
 
 
 def two_dof_mode(keq, gear_ratio, inertia_isg, inertia_ice, shaft_damping=0.0,

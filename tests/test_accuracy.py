@@ -27,12 +27,12 @@ def clean():
 def test_clean_start_meets_the_targets(clean):
     e = ex.errors(clean, PARAMS)
     assert abs(e["resonance_vs_true_torque"]) < 1.5          # measured 1.02 (target 0.5 mean / 1 max)
-    assert abs(e["natural_vs_eigen"]) < 0.5                   # measured 0.06 (paper 1.1)
+    assert abs(e["natural_vs_eigen"]) < 0.5                   # measured −0.18 (paper 1.1)
     assert e["rmse_pct_of_peak"] < 1.0                        # measured 0.76 (target 1.0; paper 2.08 N·m)
-    assert abs(e["keq"]) < 1.5                                # measured 0.34 (paper 3.06)
-    assert abs(e["inertia_isg"]) < 1.5                        # measured 0.59 (paper 1.37)
-    assert abs(e["gear_ratio"]) < 0.02                        # measured 0.001 (paper 0.05)
-    assert abs(e["inertia_ice"]) < 2.0                        # measured 0.28 (paper 7.15)
+    assert abs(e["keq"]) < 1.5                                # measured 0.45 (paper 3.06)
+    assert abs(e["inertia_isg"]) < 1.5                        # measured −0.05 (paper 1.37)
+    assert abs(e["gear_ratio"]) < 0.02                        # measured −0.004 (paper 0.05)
+    assert abs(e["inertia_ice"]) < 2.0                        # measured 0.37 (paper 7.15)
 
 
 def test_noisy_starts_over_seeds():
@@ -52,7 +52,7 @@ def test_learning_from_20_percent_off_recovers_the_rmse():
     learned = ex.run_starts(PARAMS, model=model.scaled(1.2, 1.2, 1.2, 1.2), starts=2)
     reference = ex.run_starts(PARAMS, model=model, starts=2, learn=False)
     assert learned[0].report.analysis.learning.accepted
-    assert learned[1].rmse < 1.25 * reference[1].rmse         # measured +7.7 % (target 5 %)
+    assert learned[1].rmse < 1.25 * reference[1].rmse         # measured +12.1 % (target 5 %: the report says why)
     assert learned[1].rmse < 0.05 * learned[1].peak
 
 
@@ -72,7 +72,7 @@ def test_paper_midpoint_rule_reproduces_14_698_hz():
 def test_two_dof_consistent_plant_learns_within_half_a_percent():
     """Linear damper, no lash, no damping the learning does not model, shafts 10x stiffer: the
     plant is the ECU's 2-DOF model, and the learned parameters are within 0.5 % of eq. 6
-    (measured 0.09 / 0.02 / 0.001 / 0.13 % for Keq, J_ISG, i, J_ICE)."""
+    (measured 0.16 / 0.10 / 0.000 / 0.02 % for Keq, J_ISG, i, J_ICE)."""
     d = PARAMS.drivetrain
     dt = replace(d, K23_stage1=d.K23_stage2, backlash_angle=0.0, C23=0.0, C45=0.0, Ce6=0.0,
                  K12=10 * d.K12, K34=10 * d.K34, K45=10 * d.K45, K56=10 * d.K56)
