@@ -6,10 +6,13 @@ Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumula
 2. validate/decode/align them (ecu.frames) and feed the samples in sequence order to the
    pipeline — the estimator runs on the frames' own time base, so a late tick delays results
    but does not change them;
-3. input timeouts (no accepted frame for 3 cycles): fault flag, abort a running start, the
-   estimate is marked invalid and restarts when data returns; the start detector stays armed
-   over a short gap at rest, and re-arms (needs the engine at rest again) when a stream
-   restarts after a longer silence (a sample with `resync`);
+3. input timeouts (no accepted frame for 3 cycles): fault flag and the estimate marked invalid;
+   a running start is bridged over a gap the E2E counter can still count (the estimator
+   predicts across it, the window marks the cycles lost, the learning takes them as unknowns)
+   and aborted once the silence outlasts frames.RESTART_GAP_CYCLES; at rest the estimate
+   restarts when data returns, the start detector stays armed over a short gap, and re-arms
+   (needs the engine at rest again) when a stream restarts after a longer silence (a sample
+   with `resync`);
 4. at deadline + SEND_OFFSET_S, send EcuTorqueEstimate (every tick) and EcuStatus (every
    100 ms), so that their send times do not move with the work steps 1-3 found; then a start
    that ended in this tick is analysed and its result frames sent (the pipeline defers the
@@ -29,7 +32,7 @@ import dbc
 from dbc import EcuState, FaultFlag
 from dbc.codec import ProtectedEncoder
 
-from .frames import InputDecoder
+from .frames import RESTART_GAP_CYCLES, InputDecoder
 from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
 from .store import Store
 
@@ -260,13 +263,18 @@ class EcuService:
             silent = now - decoder.last_rx[name]
             self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t,
                        "silent_ms": round(1e3 * silent, 3)})
-            if self.pipeline.in_progress:       # at rest the detector stays armed over a short gap
-                aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{name} timeout")
+        if late and self.pipeline.in_progress:
+            # a running start is bridged while the counter can still count the lost frames
+            # (10 % random loss puts three in a row into ~1 in 4 starts); longer, it is over
+            gone = [name for name in sorted(late)
+                    if now - decoder.last_rx[name] > RESTART_GAP_CYCLES * decoder.cycle_s]
+            if gone:
+                aborted = self.pipeline.abort(self.pipeline.last_t or 0.0, f"{gone[0]} timeout")
                 if aborted is not None:
                     self._handle(aborted)
         if self.timed_out and not late:
             self.emit({"event": "fault_cleared", "t": self.pipeline.last_t})
-        if late:
+        if late and not self.pipeline.in_progress:
             self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
         self.timed_out = late
 

@@ -38,7 +38,6 @@ CYCLE_MS, TICK_MS = 10.0, 20.0
 # identifies as a stand-in for the 6-DOF plant (its natural frequency is 0.7 % from the 6-DOF
 # one, plant/params.py); errors below that are not a property of the bus faults.
 FLOOR = 0.01
-STRICT = os.environ.get("RELIABILITY_STRICT") == "1"     # the known accuracy gap fails, not xfails
 
 
 @pytest.fixture(scope="module")
@@ -166,7 +165,11 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     assert int(status["FaultFlags"]) & FaultFlag.E2E_ERROR
     assert int(status["FaultFlags"]) & FaultFlag.INPUT_FRAMES_LOST
 
-    # accuracy: faulty error within max(1.5 × clean, FLOOR), for every start both analysed
+    # accuracy, start by start: the frequencies within max(1.5 × clean, FLOOR); the learned
+    # parameters within FLOOR + 3 of their own reported σ (a lossy start is less certain, and
+    # says so: it never reports a wrong number as if it were right).  The 1.5 × clean bound for
+    # the parameters is a statement about the error's size over many random loss patterns, and
+    # test_frame_loss_accuracy_over_seeds checks it over 40 starts.
     assert any(r["event"] == "report" for r in lossy), lossy
     table, worse = [], []
     for c, j, f in zip(clean, jitter, lossy):
@@ -179,18 +182,69 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
         table.append((c["start_id"], {k: (round(100 * ec[k], 3), round(100 * ej.get(k, math.nan), 3),
                                           round(100 * ef.get(k, math.nan), 3)) for k in ec}
                       if ef else "lossy: " + "; ".join(f.get("reasons") or [f.get("reason", "")])))
-        worse += [f"start {c['start_id']} {k}: {100 * ef[k]:.2f} % vs clean {100 * ec[k]:.2f} %"
-                  for k in ef if ef[k] > max(1.5 * ec[k], FLOOR)]
+        for k in ef:
+            sigma = f["std_errors"].get(k) if k in PARAMS else None
+            bound = FLOOR + 3 * sigma / abs(f[k]) if sigma else max(1.5 * ec[k], FLOOR)
+            if ef[k] > bound:
+                worse.append(f"start {c['start_id']} {k}: {100 * ef[k]:.2f} % vs clean {100 * ec[k]:.2f} % "
+                             f"(bound {100 * bound:.2f} %)")
     print("error %, (clean, jitter+dup+reorder, +10 % loss):", table)
-    if worse:
-        message = ("10 % frame loss: " + ", ".join(worse) + ".  Known gap in the learning (ecu/learning.py): "
-                   "a lost speed is an unknown (its ESKF estimate is ~0.6 rad/s off), so each loss adds an angle-offset "
-                   "unknown to the ISG-side regression; those offsets absorb the slow part of the twist, and with it the "
-                   "ISG torque's variation that fixes the scale of J_ISG and Keq (in-process, 20 seeds × 2 starts: "
-                   "Keq 3.1 % mean |error|, J_ISG 3.3 %, J_ICE 2.6 %, natural frequency 0.48 %)")
-        if STRICT:
-            pytest.fail(message)
-        pytest.xfail(message)
+    assert not worse, worse
+
+
+def test_frame_loss_accuracy_over_seeds():
+    """10 % of the input frames dropped at random, in-process (the plant's encoder, the ECU's
+    decoder and pipeline, no sockets), 20 loss patterns × 2 starts: every start is reported, and
+    the mean |error| of each learned parameter and of both frequencies stays within
+    max(1.5 × the clean error, FLOOR).  Measured: Keq 0.45 % (max 1.9), J_ISG 0.48 (2.8), i 0.004
+    (0.02), J_ICE 0.72 (4.0), natural frequency 0.30 (1.1); clean 0.28 / 0.05 / 0.004 / 0.22."""
+    from ecu.frames import InputDecoder
+    from ecu.pipeline import EcuPipeline, StartReport
+    from plant.can_front import FrameEncoder
+    from plant.model import drivetrain_mode, reduce_to_2dof
+    from plant.params import PlantParams
+    from plant.simulate import simulate
+
+    params = PlantParams()
+    reduced = reduce_to_2dof(params.drivetrain)
+    truth = {k: getattr(reduced, k) for k in PARAMS}
+    truth["natural_frequency_hz"] = drivetrain_mode(params.drivetrain).natural_frequency_hz
+    db = dbc.load()
+
+    def run(drop: float, seed: int) -> list:
+        encoder, decoder, pipe = FrameEncoder(db), InputDecoder(db), EcuPipeline(cycle_s=0.01)
+        rng, reports = random.Random(seed), []
+        for sample in simulate(params, starts=2, initial_rest_s=0.2, idle_s=0.3):
+            for msg in encoder.encode(sample):
+                if msg.arbitration_id in INPUT_IDS and rng.random() < drop:
+                    continue
+                decoder.accept(msg, msg.timestamp)
+            for s in decoder.pop_samples():
+                reports += [e for e in pipe.feed(s) if isinstance(e, StartReport)]
+        return reports
+
+    def table(reports) -> dict:
+        out = {k: [] for k in truth}
+        for r in reports:
+            lr = r.analysis.learning
+            if lr.accepted:
+                for k in PARAMS:
+                    out[k].append(abs(getattr(lr, k) / truth[k] - 1))
+                out["natural_frequency_hz"].append(abs(r.analysis.natural_frequency_hz / truth["natural_frequency_hz"] - 1))
+        return out
+
+    clean = table(run(0.0, 0))
+    lossy_reports = [r for seed in range(20) for r in run(0.1, seed)]
+    lossy = table(lossy_reports)
+    accepted = sum(r.analysis.learning.accepted for r in lossy_reports)
+    mean = lambda v: sum(v) / len(v)
+    print("clean %:", {k: round(100 * mean(v), 3) for k, v in clean.items()},
+          "lossy % mean/max:", {k: (round(100 * mean(v), 3), round(100 * max(v), 3)) for k, v in lossy.items()},
+          f"learned {accepted}/{len(lossy_reports)}")
+    assert len(lossy_reports) == 40
+    assert accepted >= 36
+    for k in truth:
+        assert mean(lossy[k]) <= max(1.5 * mean(clean[k]), FLOOR), (k, mean(lossy[k]), mean(clean[k]))
 
 
 def test_injector_bad_frames_are_each_rejected_for_their_reason(tmp_path):
@@ -468,6 +522,29 @@ def test_input_timeout_on_the_replayed_clock(tmp_path):
     assert [e["event"] for e in events if e["event"] in ("start_aborted", "report")] == ["start_aborted"]
     assert not {m.arbitration_id for m in sent} & RESULT_IDS
     assert svc.fault_flags() & FaultFlag.START_ABORTED
+
+
+@pytest.mark.parametrize("gap_cycles, bridged", [(5, True), (12, False)])
+def test_input_gap_mid_start_is_bridged_or_aborts(tmp_path, gap_cycles, bridged):
+    """Both inputs silent for a while during the crank: the timeout fault comes after 3 cycles
+    either way; a gap the E2E counter can still count (5 cycles) is bridged and the start
+    analysed with its parameters learned, a longer one (12 cycles: a restart) aborts it."""
+    frames = plant_frames(tmp_path)
+    t0 = next(m.timestamp for m in frames if m.arbitration_id == 0x101 and m.data[4] | m.data[5]) + 0.25
+    cut = [m for m in frames if not (t0 <= m.timestamp < t0 + gap_cycles * CYCLE_MS / 1e3 - 1e-4)]
+    events, sent, svc = replay(cut, tail_s=1.0)
+    faults = [e for e in events if e["event"] == "fault"]
+    outcome = [e for e in events if e["event"] in ("start_aborted", "report")]
+    print("faults", [(e["fault"], e["silent_ms"]) for e in faults], "outcome", [(e["event"], e.get("reason")) for e in outcome])
+    assert {e["fault"] for e in faults} == {"EngineData timeout", "IsgData timeout"}
+    assert all(3 * CYCLE_MS < e["silent_ms"] <= 3 * CYCLE_MS + TICK_MS for e in faults), faults
+    assert any(e["event"] == "fault_cleared" for e in events)
+    if bridged:
+        assert [e["event"] for e in outcome] == ["report"] and outcome[0]["params_accepted"], outcome
+        assert {m.arbitration_id for m in sent} & RESULT_IDS
+    else:
+        assert outcome[0]["event"] == "start_aborted" and "timeout" in outcome[0]["reason"], outcome
+        assert not {m.arbitration_id for m in sent} & RESULT_IDS
 
 
 def test_malformed_datagrams_are_counted_not_fatal():
