@@ -33,7 +33,7 @@ def _case(args):
     params, seed, cycle_s, noisy = args
     dist = replace(NOISE, seed=seed) if noisy else Disturbances(seed=seed)
     res = ex.run_starts(params, starts=2, cycle_s=cycle_s, disturbances=dist)
-    out = {"f_eigen": drivetrain_mode(params.drivetrain).natural_frequency_hz}
+    out = {"f_eigen": drivetrain_mode(params.drivetrain).natural_frequency_hz, "seed": seed}
     if not res:
         return out
     out.update(ex.errors(res[0], params))

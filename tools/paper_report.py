@@ -73,6 +73,44 @@ def summary_rows(results, default):
     return rows
 
 
+# Why a row misses its target (measured; the code comments named hold the numbers).
+GAP_CAUSES = {
+    "resonance frequency, 100 Hz, clean": "on one drivetrain the CWT peak of the ESKF's elastic torque "
+        "T(θ̂) sits just above the true damper torque's (which carries C·θ̇ as well); the cause is not "
+        "isolated further",
+    "resonance frequency, 100 Hz, noisy": "a single start: a second scalogram peak of the noisy estimate "
+        "wins over the drivetrain's (every other start is within 2 %)",
+    "resonance frequency, 200 Hz, noisy": "the sensors' 0.5 rpm angle jitter per interval doubles the "
+        "mean-speed noise at 5 ms; the estimate then shows spurious peaks (not analysed further)",
+    "natural frequency, 100 Hz, noisy": "it follows the learned set's scatter, which the unmeasured ISG "
+        "torque causes (10 seeds × 15 drivetrains: 1.36 % with the disturbance alone, 0.55 % with the "
+        "speed noise alone)",
+    "damper-torque RMSE % of peak, noise + disturbance": "mostly the unmeasured ISG torque (1.48 % with "
+        "it alone, 0.96 % with the speed noise alone, 10 seeds), and a Q/R trade-off: the tunings that "
+        "bring the noisy RMSE under 1.5 % raise the clean one above 1 % (ecu/eskf.py, tuning notes)",
+    "J_ISG, noisy": "the unmeasured ISG torque (20 Hz low-passed, 2 N·m σ) is a coloured equation error "
+        "of the ISG-side regression that the drivetrain responds to, so it correlates with the angle "
+        "regressors (10 seeds: J_ISG 2.63 %, Keq 3.28 % with it alone; 0.86 / 0.81 % with the speed "
+        "noise alone); the clean runs meet it",
+    "Keq, noisy": "as for J_ISG (the same regression)",
+    "RMSE after learning from 20 % off vs true params": "the learned i is ~0.004 % off (the sweep's "
+        "clean i error is 0.004-0.005 %), and the ESKF is that sensitive to i: the twist integrates "
+        "ω_ISG·Δ(1/i) and the filter puts the ISG-side residual on the ISG speed, not the twist, which "
+        "shifts its idle torque by ~1.2 N·m (a twist-rate bias state did not help: 4.31 → 4.29 N·m); "
+        "with i exact, the learned Keq, J_ISG and J_ICE give 3.88 against 3.85 N·m (+0.8 %)",
+}
+
+
+def gaps(rows) -> list[str]:
+    """One line per summary row that misses its target: by how much (the verdict) and why."""
+    out = []
+    for label, _truth, ours, _target, _paper, verdict in rows[1:]:
+        if "not met" in verdict:
+            why = GAP_CAUSES.get(label, "cause not analysed")
+            out.append(f"- **{label}** ({verdict.replace('**', '')}; ours {ours}): {why}.")
+    return out
+
+
 def _table(rows):
     head, *body = rows
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -95,6 +133,8 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
          "Errors are |ours/truth − 1| in % against the named truth; the first start of each run "
          "(ECU with the eq.-6 parameters) unless stated.",
          "", "## Summary", "", _table(summary_rows(results, default)), "",
+         *(["Where a target is missed, and why:", "", *gaps(summary_rows(results, default)), ""]
+           if gaps(summary_rows(results, default)) else []),
          "Resonance truth: the CWT (same wavelet, VPO, detrend and COI as the ECU) of the plant's true "
          "damper torque over the ECU's start window.  The transient peak is not the natural frequency: "
          "see the 'resonance peak vs eigenfrequency' row.  Keq truth: the eq.-6 reduction in damper "
