@@ -43,6 +43,11 @@ from .model import DrivetrainModel
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 SUBSTEPS = 4
+# The lash anchor's ISG-side torque is an average acceleration over at least this span: the
+# teeth's impact as the lash closes decelerates the ISG for a few ms, and over one 5 ms interval
+# (200 Hz) it read −200 N·m where the chain carried −37 (the anchor then put θ̂ deep in damper
+# stage 2 and the start's RMSE went from 5 to 36 N·m).  One 10 ms interval at 100 Hz, as before.
+ANCHOR_SPAN_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -152,7 +157,7 @@ class Eskf:
         self.saturated = 0
         self.saturated_steps = 0
         self.anchors = 0
-        self._prev_isg_speed = None
+        self._isg_history: list = []
 
     def widen_twist(self, sigma_rad: float) -> None:
         """Add σ² to the twist variance (e.g. the lash position is unknown when cranking begins)."""
@@ -230,7 +235,7 @@ class Eskf:
             self.x_post = s
             self.x = s[:4].copy()
             self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
-            self._prev_isg_speed = None
+            self._isg_history = []
             return
         k = p @ hm.T @ s_inv                            # K = P Hᵀ S⁻¹
         self.nis = float(self.y @ s_inv @ self.y)
@@ -244,7 +249,7 @@ class Eskf:
         if seen[1] and math.isfinite(isg_torque):
             self._anchor_in_gap(ts, isg_torque, isg_speed)
         else:
-            self._prev_isg_speed = None
+            self._isg_history = []
 
     @property
     def mean_speeds(self) -> tuple[float, float]:
@@ -255,13 +260,19 @@ class Eskf:
     def _anchor_in_gap(self, ts: float, isg_torque: float, isg_speed: float) -> None:
         """Inside the backlash gap the chain torque does not depend on θ, so no innovation can move
         θ̂ (zero Jacobian): a wrong flank at crank start would persist.  When θ̂ is in the gap but
-        the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the last two mean
-        speeds, θ̂ is re-anchored on the characteristic at that torque."""
-        prev, self._prev_isg_speed = self._prev_isg_speed, isg_speed
-        if prev is None or self._segments[self.segment(self.x[2])][2] != 0.0:
+        the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds
+        ANCHOR_SPAN_S apart (and the mean torque between), θ̂ is re-anchored on the
+        characteristic at that torque."""
+        span = max(1, round(ANCHOR_SPAN_S / ts))
+        history = self._isg_history
+        history.append((isg_speed, isg_torque))
+        if len(history) > span + 1:
+            del history[0]
+        if len(history) < span + 1 or self._segments[self.segment(self.x[2])][2] != 0.0:
             return
         m = self.model
-        implied = m.gear_ratio * (m.inertia_isg * (isg_speed - prev) / ts - isg_torque)
+        mean_torque = sum(u for _, u in history[1:]) / span
+        implied = m.gear_ratio * (m.inertia_isg * (isg_speed - history[0][0]) / (span * ts) - mean_torque)
         if abs(implied) < self.tuning.lash_anchor_nm:
             return
         for a, b, slope, offset in self._segments:

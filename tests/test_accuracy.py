@@ -81,3 +81,11 @@ def test_two_dof_consistent_plant_learns_within_half_a_percent():
     assert e["accepted"]
     for name in ("keq", "inertia_isg", "gear_ratio", "inertia_ice"):
         assert abs(e[name]) < 0.5, (name, e[name])
+
+
+def test_lash_anchor_at_200_hz_is_not_fooled_by_the_teeth_impact():
+    """At 200 Hz one 5 ms interval holds the teeth's impact as the lash closes; the ESKF's lash
+    anchor averages the ISG side over 10 ms (eskf.ANCHOR_SPAN_S).  Noise seed 3: RMSE 3.15 N·m
+    = 1.1 % of the peak (over one interval it was 35.6 N·m, the twist anchored in stage 2)."""
+    r = ex.run_starts(PARAMS, starts=1, cycle_s=0.005, disturbances=replace(NOISE, seed=3))[0]
+    assert r.rmse < 0.03 * r.peak, (r.rmse, r.peak)

@@ -78,10 +78,11 @@ GAP_CAUSES = {
     "resonance frequency, 100 Hz, clean": "on one drivetrain the CWT peak of the ESKF's elastic torque "
         "T(θ̂) sits just above the true damper torque's (which carries C·θ̇ as well); the cause is not "
         "isolated further",
-    "resonance frequency, 100 Hz, noisy": "a single start: a second scalogram peak of the noisy estimate "
-        "wins over the drivetrain's (every other start is within 2 %)",
-    "resonance frequency, 200 Hz, noisy": "the sensors' 0.5 rpm angle jitter per interval doubles the "
-        "mean-speed noise at 5 ms; the estimate then shows spurious peaks (not analysed further)",
+    "resonance frequency, 100 Hz, noisy": "the 9.75 Hz drivetrain: its true torque has three near-equal "
+        "scalogram peaks (7.3, 8.7 and 11.5 Hz, 17-20 N·m), and which is highest changes with the noise "
+        "seed; the estimate's and the truth's can differ (every other start is within 2 %)",
+    "resonance frequency, 200 Hz, noisy": "the same 9.75 Hz drivetrain (its three peaks); the other "
+        "drivetrains' starts are within 1 % but one",
     "natural frequency, 100 Hz, noisy": "it follows the learned set's scatter, which the unmeasured ISG "
         "torque causes (10 seeds × 15 drivetrains: 1.36 % with the disturbance alone, 0.55 % with the "
         "speed noise alone)",
