@@ -166,10 +166,13 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # unknowns: use the most orders the rows support (50 Hz: 11 rows → orders 2 and 4)
     rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
     orders = tuple(config.compression_orders)
-    # each lost engine speed costs the engine rows one unknown, each lost ISG sample two
+    # each lost engine speed costs the rows it touches one unknown, each lost ISG sample two: the
+    # rows without a loss count, the touched ones as far as they outnumber their unknowns
     touching = lambda lost, lo_r, hi_r: sum(bool(rows_ice[max(j + lo_r, 0):max(j + hi_r, 0)].any())
                                             for j in np.flatnonzero(lost))
-    rows_ice_effective = int(rows_ice.sum()) - touching(lost_e, -2, 0) - 2 * touching(lost_i, -3, 1)
+    touched = int((rows_ice & ~has_both).sum())
+    rows_ice_effective = int((rows_ice & has_both).sum()) + \
+        max(0, touched - touching(lost_e, -2, 0) - 2 * touching(lost_i, -3, 1))
     while len(orders) > 1 and rows_ice_effective < 3 + 2 * len(orders) + 4:
         orders = orders[:-1]
     # A lost engine speed inside the ISG rows is an angle offset the ISG side cannot pin down (it
@@ -235,25 +238,28 @@ def _rejection(values: dict, std: dict, condition: float, bounds: LearningBounds
     return None
 
 
+# σ of the CWT peak as an estimate of the natural frequency (the report's "resonance peak vs
+# eigenfrequency" row: 4.7 % mean |difference| over 15 drivetrains, up to 25 %)
+PEAK_VS_NATURAL_SIGMA = 0.05
+
+
 def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) -> LearningResult:
     """The paper's route for J_ICE (eq. 26 with the corrected eq. 25), used when the engine
     equation has too few unfired samples: J_ICE = 1/(ω²/Keq − 1/(i²·J_ISG)) with ω the CWT
-    peak.  The peak sits ~0.5-5 % off the natural frequency, and J_ICE moves ~3.4 % per 1 %."""
+    peak.  Its σ: dJ_ICE/J_ICE = (ω²/Keq)·J_ICE · 2·dω/ω with dω/ω = PEAK_VS_NATURAL_SIGMA (the
+    default drivetrain: ×4, so ±20 %), which the plausibility rule then judges like any other."""
     w2 = (2 * math.pi * f_peak) ** 2
     denom = w2 / lr.keq - 1.0 / (lr.gear_ratio ** 2 * lr.inertia_isg)
     if not denom > 0:
         return lr
     j_ice = 1.0 / denom
-    # the ISG side's own checks first (its set was not checked: learn stopped at the engine side)
-    values = {"keq": lr.keq, "gear_ratio": lr.gear_ratio, "inertia_isg": lr.inertia_isg}
-    reason = _rejection(values, lr.std_errors, lr.condition, config.bounds)
-    lo_b, hi_b = config.bounds.inertia_ice
-    if reason is None and not lo_b <= j_ice <= hi_b:
-        reason = f"inertia_ice = {j_ice:.4g} implausible"
-    accepted = reason is None
-    return LearningResult(accepted, reason,
+    std = {**lr.std_errors, "inertia_ice": j_ice * (w2 / lr.keq) * j_ice * 2.0 * PEAK_VS_NATURAL_SIGMA}
+    # the ISG side's checks too (its set was not checked: learn stopped at the engine side)
+    values = {"keq": lr.keq, "gear_ratio": lr.gear_ratio, "inertia_isg": lr.inertia_isg, "inertia_ice": j_ice}
+    reason = _rejection(values, std, lr.condition, config.bounds)
+    return LearningResult(reason is None, reason,
                           lr.keq, lr.gear_ratio, lr.inertia_isg, j_ice, f_peak, math.nan,
-                          lr.std_errors, lr.rows_isg, 0, lr.condition, "resonance peak")
+                          std, lr.rows_isg, 0, lr.condition, "resonance peak")
 
 
 def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = AnalysisConfig()) -> StartAnalysis:

@@ -15,10 +15,10 @@ with α = Keq/i, β = Keq/i², Ā = (a[k−1] + 10·a[k] + a[k+1])/12 (the kerne
 exact for cubics), ū the kernel average of the torque from its interval means
 (interval_kernel_mean), m̄ = ½(m[k] + m[k+1]), c the chain's offset (initial twist, lash flank,
 damper stage-2 offset) and γ, δ the chain and ISG dampings (the damper's own C·θ̇ is known
-design data and enters with ū: ecu.analysis, AnalysisConfig.known_damper_damping).  No differentiation of noisy
-speeds beyond one difference, no bias at 14.5 Hz (the kernel is applied to both sides).  Only
-rows where the chain stays in one segment (damper stage 2, teeth on the driving flank) enter,
-so the chain law is affine there.
+design data and enters with ū: ecu.analysis, AnalysisConfig.known_damper_damping).  No
+differentiation of noisy speeds beyond one difference, no bias at 14.5 Hz (the kernel is
+applied to both sides).  Only rows where the chain stays in one segment (damper stage 2, teeth
+on the driving flank) enter, so the chain law is affine there.
 
 J_ICE: the paper takes it from eq. (26) with the CWT peak and the wrong eq. (25).  We use the
 engine equation while the engine is unfired: adding both equations eliminates the shaft,
@@ -111,7 +111,8 @@ def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
 # Used for the summed (engine-side) equation only: on the ISG side, 15 drivetrains × 20 noise
 # seeds, the starts learned either way gave Keq 2.93 → 3.22 % mean |error| with pairs (J_ISG
 # 2.44 → 2.46, J_ICE unchanged), while pairs on the engine side alone took J_ICE 4.10 → 3.61 %
-# (clean 0.63 → 0.41 %) and the lost engine speeds' estimates from 0.10 to 0.03 rad/s rms.
+# (266 and 275 of 300 starts learned; clean 0.63 → 0.61 %) and the lost engine speeds'
+# estimates from 0.10 to 0.03 rad/s rms.
 
 
 class RowOperator:
@@ -209,10 +210,10 @@ def lost_isg_columns(lost_isg: np.ndarray, sel: np.ndarray, ts: float, g_torque:
     """Columns for the errors of a lost ISG sample j's estimates (speed δ, torque ε) in the
     ω̇_ISG-form rows (row r ↔ sample k = r+1, differencing m_I[k+1] − m_I[k]): δ enters rows
     j−2 and j−1 through the difference (∓δ/T) and every later row through the ISG angle
-    (−g_β·w·T·δ·Λ(H_j)), ε rows j−3…j through ū (g_u·ε times interval_kernel_mean's weights).  The products with the
-    coefficients g_u = 1/J_ISG, g_β = β/J_ISG are taken from the previous solve (fit_isg_side
-    iterates).  Unlike a free angle offset, δ is tied to the rows around the loss, so the block
-    of rows keeps one intercept."""
+    (−g_β·w·T·δ·Λ(H_j)), ε rows j−3…j through ū (g_u·ε times interval_kernel_mean's weights).
+    The products with the coefficients g_u = 1/J_ISG, g_β = β/J_ISG are taken from the previous
+    solve (fit_isg_side iterates).  Unlike a free angle offset, δ is tied to the rows around the
+    loss, so the block of rows keeps one intercept."""
     n = len(lost_isg) - 2
     out = []
     for j in np.flatnonzero(lost_isg):
@@ -446,7 +447,8 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
         d, v = full[index[q]], var[index[q]]
         if math.isfinite(d) and math.isfinite(v):
             delta[j], sigma[j] = d, math.sqrt(max(v, 0.0))
-    return (theta, {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}, cond), int(sel.sum()), (delta, sigma)
+    sigma_ice = float(math.sqrt(max(cov[0, 0], 0.0)))
+    return (theta, {"inertia_ice": sigma_ice}, cond), int(sel.sum()), (delta, sigma)
 
 
 def two_dof_mode(keq, gear_ratio, inertia_isg, inertia_ice, shaft_damping=0.0,

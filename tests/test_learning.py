@@ -130,7 +130,8 @@ def test_paired_rows_covariance_matches_monte_carlo():
 
 def test_resonance_route_for_j_ice_keeps_the_isg_sides_checks():
     """When the engine rows are too few, J_ICE comes from the resonance peak (eq. 26): the ISG
-    side's set must still pass its own checks (a Keq known to ±300 % was accepted before)."""
+    side's set must still pass its own checks (a Keq known to ±300 % was accepted before), and
+    J_ICE gets the σ the peak's distance from the natural frequency implies."""
     lr = LearningResult(False, "too few unfired samples", keq=11.0, gear_ratio=2.26, inertia_isg=0.104,
                         std_errors={"keq": 36.0, "gear_ratio": 0.98, "inertia_isg": 0.03}, condition=7.6e3,
                         ice_method="none")
@@ -138,4 +139,8 @@ def test_resonance_route_for_j_ice_keeps_the_isg_sides_checks():
     assert not out.accepted and out.reason
     good = dataclasses.replace(lr, keq=1586.0, gear_ratio=2.1, inertia_isg=0.0876,
                                std_errors={"keq": 8.0, "gear_ratio": 1e-4, "inertia_isg": 5e-4})
-    assert _ice_from_peak(good, 14.5, AnalysisConfig()).accepted
+    # the peak is a ~5 % estimate of the natural frequency: J_ICE ±20 % here, so not used, and said
+    out = _ice_from_peak(good, 14.5, AnalysisConfig())
+    assert out.inertia_ice == pytest.approx(0.38, rel=0.05) and not out.accepted
+    assert "inertia_ice too uncertain" in out.reason
+    assert out.std_errors["inertia_ice"] / out.inertia_ice == pytest.approx(0.2, rel=0.15)

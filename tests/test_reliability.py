@@ -194,10 +194,12 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
 
 def test_frame_loss_accuracy_over_seeds():
     """10 % of the input frames dropped at random, in-process (the plant's encoder, the ECU's
-    decoder and pipeline, no sockets), 20 loss patterns × 2 starts: every start is reported, and
-    the mean |error| of each learned parameter and of both frequencies stays within
-    max(1.5 × the clean error, FLOOR).  Measured: Keq 0.45 % (max 1.9), J_ISG 0.48 (2.8), i 0.004
-    (0.02), J_ICE 0.72 (4.0), natural frequency 0.30 (1.1); clean 0.28 / 0.05 / 0.004 / 0.22."""
+    decoder and pipeline, no sockets), 20 loss patterns × 2 starts: every start is reported; the
+    mean |error| of each learned parameter and of the natural frequency stays within
+    max(1.5 × the clean error, FLOOR); and every learned value is within FLOOR + 3 of its own
+    reported σ.  Measured: 38 of 40 learned, Keq 0.44 % (max 1.9), J_ISG 0.48 (2.8), i 0.005
+    (0.02), J_ICE 0.71 (4.0), natural frequency 0.31 (1.1); clean 0.28 / 0.05 / 0.004 / 0.22;
+    the largest error is 0.74 of its FLOOR + 3σ."""
     from ecu.frames import InputDecoder
     from ecu.pipeline import EcuPipeline, StartReport
     from plant.can_front import FrameEncoder
@@ -230,6 +232,8 @@ def test_frame_loss_accuracy_over_seeds():
             if lr.accepted:
                 for k in PARAMS:
                     out[k].append(abs(getattr(lr, k) / truth[k] - 1))
+                    sigma = lr.std_errors[k] / abs(getattr(lr, k))
+                    assert out[k][-1] <= FLOOR + 3 * sigma, (k, out[k][-1], sigma, r.start_id)
                 out["natural_frequency_hz"].append(abs(r.analysis.natural_frequency_hz / truth["natural_frequency_hz"] - 1))
         return out
 

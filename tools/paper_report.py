@@ -81,8 +81,8 @@ GAP_CAUSES = {
     "resonance frequency, 100 Hz, noisy": "the 9.75 Hz drivetrain: its true torque has three near-equal "
         "scalogram peaks (7.3, 8.7 and 11.5 Hz, 17-20 N·m), and which is highest changes with the noise "
         "seed; the estimate's and the truth's can differ (every other start is within 2 %)",
-    "resonance frequency, 200 Hz, noisy": "the same 9.75 Hz drivetrain (its three peaks); the other "
-        "drivetrains' starts are within 1 % but one",
+    "resonance frequency, 200 Hz, noisy": "the same 9.75 Hz drivetrain (its three peaks): the 4 starts "
+        "of 150 beyond 1 % are all its own, every other drivetrain's are within 1 %",
     "natural frequency, 100 Hz, noisy": "it follows the learned set's scatter, which the unmeasured ISG "
         "torque causes (10 seeds × 15 drivetrains: 1.36 % with the disturbance alone, 0.55 % with the "
         "speed noise alone)",
