@@ -215,10 +215,14 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
                                                    lost_engine=lost_e, lost_isg=lost_i)
     j_ice, engine_damping = th2[0], th2[2]
     std = {**std, **std2}
-    fn, zeta = two_dof_mode(keq, ratio, j_isg, max(j_ice, 1e-12), shaft_damping=gamma * ratio,
-                            isg_damping=delta - gamma / ratio, engine_damping=max(engine_damping, 0.0))
     values = {"keq": keq, "gear_ratio": ratio, "inertia_isg": j_isg, "inertia_ice": j_ice}
     reason = _rejection(values, std, max(cond, cond2), bounds)
+    fn = zeta = math.nan
+    if reason is None and not all(map(math.isfinite, (gamma, delta, engine_damping))):
+        reason = "non-finite damping estimate"        # a degenerate regression (e.g. most samples lost)
+    if reason is None:
+        fn, zeta = two_dof_mode(keq, ratio, j_isg, max(j_ice, 1e-12), shaft_damping=gamma * ratio,
+                                isg_damping=delta - gamma / ratio, engine_damping=max(engine_damping, 0.0))
     return LearningResult(reason is None, reason, keq, ratio, j_isg, j_ice, fn, zeta, std,
                           n_isg, n_ice, max(cond, cond2))
 

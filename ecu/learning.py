@@ -70,6 +70,9 @@ class LearningBounds:
     min_rows: int = 12
 
 
+MIN_DOF = 3     # rows beyond the unknowns below which a fit's σ is not estimated (reported inf)
+
+
 def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
     """Column-scaled least squares: (θ, covariance of θ, condition number of the scaled X).
 
@@ -87,7 +90,10 @@ def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
     theta_s, _, _, sv = np.linalg.lstsq(xs, y, rcond=None)
     cond = float(sv[0] / sv[-1]) if sv[-1] > 0 else math.inf
     resid = y - xs @ theta_s
-    sigma2 = float(resid @ resid) / max(len(y) - x.shape[1], 1)
+    dof = len(y) - x.shape[1]
+    if dof < MIN_DOF:        # (nearly) as many unknowns as rows: the residual says nothing of σ
+        return theta_s / scale, np.full((x.shape[1], x.shape[1]), math.inf), cond
+    sigma2 = float(resid @ resid) / dof
     try:
         inv = np.linalg.inv(xs.T @ xs)
     except np.linalg.LinAlgError:
@@ -138,7 +144,9 @@ def row_operator(sel, pairs: bool = False) -> RowOperator:
 
 
 def _std(jacobian: np.ndarray, cov: np.ndarray) -> float:
-    """Delta-method standard error of a function with gradient `jacobian`."""
+    """Delta-method standard error of a function with gradient `jacobian` (inf: not estimated)."""
+    if not np.all(np.isfinite(cov)):
+        return math.inf
     return float(math.sqrt(max(jacobian @ cov @ jacobian, 0.0)))
 
 

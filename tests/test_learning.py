@@ -144,3 +144,37 @@ def test_resonance_route_for_j_ice_keeps_the_isg_sides_checks():
     assert out.inertia_ice == pytest.approx(0.38, rel=0.05) and not out.accepted
     assert "inertia_ice too uncertain" in out.reason
     assert out.std_errors["inertia_ice"] / out.inertia_ice == pytest.approx(0.2, rel=0.15)
+
+
+def test_heavy_random_loss_never_raises_and_what_is_accepted_is_within_its_sigma(first_start):
+    """Up to 70 % of either channel lost (some as one gap of up to 14 samples), fills 2 rad/s and
+    20 N·m off: the analysis never raises (a NaN damping estimate used to reach the eigen-solver)
+    and never reports a σ from a fit with no degrees of freedom left (J_ICE ±1e-12 was accepted
+    at 12 % off).  Measured, these 150 cases: 15 learned, the largest error 1 % + 0.56 × 3σ."""
+    from ecu.analysis import analyse
+
+    window, model, truth = first_start
+    rng = np.random.default_rng(0)
+    n = len(window.t)
+    learned, worst = 0, 0.0
+    for case in range(150):
+        lost_e, lost_i = rng.random(n) < rng.uniform(0, 0.7), rng.random(n) < rng.uniform(0, 0.7)
+        if case % 3 == 0:
+            a = int(rng.integers(0, n - 15))
+            b = a + int(rng.integers(1, 15))
+            lost_e[a:b] = lost_i[a:b] = True
+        w = dataclasses.replace(window, engine_speed=window.engine_speed + lost_e * rng.normal(0, 2, n),
+                                isg_speed=window.isg_speed + lost_i * rng.normal(0, 2, n),
+                                isg_torque=window.isg_torque + lost_i * rng.normal(0, 20, n),
+                                filled=lost_e | lost_i, filled_engine=lost_e, filled_isg=lost_i)
+        lr = analyse(w, model, AnalysisConfig()).learning
+        if lr.accepted:
+            learned += 1
+            for k in PARAMS:
+                sigma = lr.std_errors[k] / abs(getattr(lr, k))
+                assert sigma > 1e-6, (case, k, lr.std_errors)
+                ratio = (abs(getattr(lr, k) / getattr(truth, k) - 1) - 0.01) / (3 * sigma)
+                worst = max(worst, ratio)
+                assert ratio <= 1.0, (case, k, lr)
+    print("learned", learned, "of 150; largest (error − 1 %)/3σ", round(worst, 2))
+    assert learned >= 10
