@@ -267,7 +267,20 @@ def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) ->
 
 
 def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = AnalysisConfig()) -> StartAnalysis:
+    """The start's analysis; a numerical failure inside (a corner case of the regressions on a
+    degenerate window) is a start without results and a named reason, never an ECU that stops."""
     t0 = time.perf_counter()
+    try:
+        return _analyse(window, model, config, t0)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        why = f"analysis failed: {type(exc).__name__}: {' '.join(str(exc).split())}"
+        nan2 = (math.nan, math.nan)
+        res = cwt.Resonance(math.nan, math.nan, math.nan, nan2, math.nan, nan2, math.nan, (), why)
+        return StartAnalysis(res, LearningResult(False, why), math.nan, math.nan, (why,),
+                             time.perf_counter() - t0, math.nan)
+
+
+def _analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig, t0: float) -> StartAnalysis:
     fs = 1.0 / window.ts
     f_max = min(config.f_max_hz, 0.74 * fs / 2)
     reasons = []

@@ -178,3 +178,20 @@ def test_heavy_random_loss_never_raises_and_what_is_accepted_is_within_its_sigma
                 assert ratio <= 1.0, (case, k, lr)
     print("learned", learned, "of 150; largest (error − 1 %)/3σ", round(worst, 2))
     assert learned >= 10
+
+
+def test_a_numerical_failure_in_the_analysis_is_a_named_reason(first_start, monkeypatch):
+    """Whatever the regressions hit on a degenerate window, the start ends with a reason and no
+    numbers, and the caller (the ECU's tick) goes on."""
+    import ecu.analysis as analysis
+
+    window, model, _ = first_start
+
+    def broken(*args, **kwargs):
+        raise np.linalg.LinAlgError("SVD did not converge")
+
+    monkeypatch.setattr(analysis, "learn", broken)
+    out = analysis.analyse(window, model, AnalysisConfig())
+    assert not out.learning.accepted and not out.resonance_found
+    assert out.reasons == ("analysis failed: LinAlgError: SVD did not converge",)
+    assert math.isnan(out.natural_frequency_hz)
