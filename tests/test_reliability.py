@@ -76,6 +76,22 @@ def stopped(proc: Proc) -> dict:
     return proc.wait_for("stopped", 5)
 
 
+def relative_sigmas(report: dict) -> dict:
+    """The report's σ of each learned parameter relative to its value, and that of the natural
+    frequency by propagation (f² ∝ Keq·(1/J_ICE + 1/(i²·J_ISG)), the parameters' errors taken as
+    independent)."""
+    std = report.get("std_errors") or {}
+    rel = {k: std[k] / abs(report[k]) for k in PARAMS if std.get(k) is not None and report.get(k)}
+    if len(rel) == len(PARAMS):
+        inv_ice = 1.0 / report["inertia_ice"]
+        inv_isg = 1.0 / (report["gear_ratio"] ** 2 * report["inertia_isg"])
+        w_ice, w_isg = inv_ice / (inv_ice + inv_isg), inv_isg / (inv_ice + inv_isg)
+        rel["natural_frequency_hz"] = 0.5 * math.sqrt(rel["keq"] ** 2 + (w_ice * rel["inertia_ice"]) ** 2
+                                                      + (w_isg * rel["inertia_isg"]) ** 2
+                                                      + (2 * w_isg * rel["gear_ratio"]) ** 2)
+    return rel
+
+
 def errors(report: dict, truth: dict) -> dict:
     return {k: abs(report[k] / v - 1) for k, v in truth.items() if report.get(k) is not None}
 
@@ -165,8 +181,8 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     assert int(status["FaultFlags"]) & FaultFlag.E2E_ERROR
     assert int(status["FaultFlags"]) & FaultFlag.INPUT_FRAMES_LOST
 
-    # accuracy, start by start: the frequencies within max(1.5 × clean, FLOOR); the learned
-    # parameters within FLOOR + 3 of their own reported σ (a lossy start is less certain, and
+    # accuracy, start by start: the learned parameters and the natural frequency that follows
+    # from them within FLOOR + 3 of their own reported σ (a lossy start is less certain, and
     # says so: it never reports a wrong number as if it were right).  The 1.5 × clean bound for
     # the parameters is a statement about the error's size over many random loss patterns, and
     # test_frame_loss_accuracy_over_seeds checks it over 40 starts.
@@ -182,9 +198,10 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
         table.append((c["start_id"], {k: (round(100 * ec[k], 3), round(100 * ej.get(k, math.nan), 3),
                                           round(100 * ef.get(k, math.nan), 3)) for k in ec}
                       if ef else "lossy: " + "; ".join(f.get("reasons") or [f.get("reason", "")])))
+        relative = relative_sigmas(f)
         for k in ef:
-            sigma = f["std_errors"].get(k) if k in PARAMS else None
-            bound = FLOOR + 3 * sigma / abs(f[k]) if sigma else max(1.5 * ec[k], FLOOR)
+            sigma = relative.get(k)
+            bound = FLOOR + 3 * sigma if sigma else max(1.5 * ec[k], FLOOR)
             if ef[k] > bound:
                 worse.append(f"start {c['start_id']} {k}: {100 * ef[k]:.2f} % vs clean {100 * ec[k]:.2f} % "
                              f"(bound {100 * bound:.2f} %)")
@@ -196,8 +213,8 @@ def test_frame_loss_accuracy_over_seeds():
     """10 % of the input frames dropped at random, in-process (the plant's encoder, the ECU's
     decoder and pipeline, no sockets), 20 loss patterns × 2 starts: every start is reported; the
     mean |error| of each learned parameter and of the natural frequency stays within
-    max(1.5 × the clean error, FLOOR); and every learned value is within FLOOR + 3 of its own
-    reported σ.  Measured: 38 of 40 learned, Keq 0.44 % (max 1.9), J_ISG 0.48 (2.8), i 0.005
+    max(1.5 × the clean error, FLOOR); and every learned value, and the natural frequency, is
+    within FLOOR + 3 of its own reported σ.  Measured: 38 of 40 learned, Keq 0.44 % (max 1.9), J_ISG 0.48 (2.8), i 0.005
     (0.02), J_ICE 0.71 (4.0), natural frequency 0.31 (1.1); clean 0.28 / 0.05 / 0.004 / 0.22;
     the largest error is 0.74 of its FLOOR + 3σ."""
     from ecu.frames import InputDecoder
@@ -234,7 +251,10 @@ def test_frame_loss_accuracy_over_seeds():
                     out[k].append(abs(getattr(lr, k) / truth[k] - 1))
                     sigma = lr.std_errors[k] / abs(getattr(lr, k))
                     assert out[k][-1] <= FLOOR + 3 * sigma, (k, out[k][-1], sigma, r.start_id)
-                out["natural_frequency_hz"].append(abs(r.analysis.natural_frequency_hz / truth["natural_frequency_hz"] - 1))
+                fn = r.analysis.natural_frequency_hz
+                out["natural_frequency_hz"].append(abs(fn / truth["natural_frequency_hz"] - 1))
+                sigma = relative_sigmas({**lr.params(), "std_errors": lr.std_errors}).get("natural_frequency_hz")
+                assert sigma is None or out["natural_frequency_hz"][-1] <= FLOOR + 3 * sigma, (fn, sigma)
         return out
 
     clean = table(run(0.0, 0))
