@@ -48,6 +48,10 @@ SUBSTEPS = 4
 # (200 Hz) it read −200 N·m where the chain carried −37 (the anchor then put θ̂ deep in damper
 # stage 2 and the start's RMSE went from 5 to 36 N·m).  One 10 ms interval at 100 Hz, as before.
 ANCHOR_SPAN_S = 0.01
+# …and its converse (_unload) over at least this span, two intervals at any rate: the impact as
+# the teeth close reads as a near-zero torque over one span that straddles it (at 200 Hz over
+# 10 ms it moved θ̂ back into the gap after contact: RMSE 3.2 → 13.9 N·m)
+UNLOAD_SPAN_S = 0.02
 
 
 @dataclass(frozen=True)
@@ -61,6 +65,8 @@ class EskfTuning:
     speed_model: str = "mean"        # mean | point
     torque_limit_nm: float = 1500.0  # |T̂_shf| beyond this is not physical: θ̂ is held at the limit
     lash_anchor_nm: float = 40.0     # in the gap while the ISG side carries more than this: re-anchor θ̂
+    unloaded_nm: float = 10.0        # loaded θ̂, but the ISG side carries less than this while …
+    unloaded_push_nm: float = 30.0   # … the ISG pushes with more (i·T_ISG): θ̂ goes into the gap
 
     def __post_init__(self):
         if self.discretisation not in ("exact", "euler"):
@@ -262,17 +268,26 @@ class Eskf:
         θ̂ (zero Jacobian): a wrong flank at crank start would persist.  When θ̂ is in the gap but
         the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds
         ANCHOR_SPAN_S apart (and the mean torque between), θ̂ is re-anchored on the
-        characteristic at that torque."""
+        characteristic at that torque.  Outside the gap, the converse check (_unload)."""
         span = max(1, round(ANCHOR_SPAN_S / ts))
+        long_span = max(2, round(UNLOAD_SPAN_S / ts))
         history = self._isg_history
         history.append((isg_speed, isg_torque))
-        if len(history) > span + 1:
+        if len(history) > long_span + 1:
             del history[0]
-        if len(history) < span + 1 or self._segments[self.segment(self.x[2])][2] != 0.0:
-            return
         m = self.model
-        mean_torque = sum(u for _, u in history[1:]) / span
-        implied = m.gear_ratio * (m.inertia_isg * (isg_speed - history[0][0]) / (span * ts) - mean_torque)
+
+        def implied_over(n):        # (ISG-side chain torque, mean T_ISG) over the last n intervals
+            mean_u = sum(u for _, u in history[-n:]) / n
+            return m.gear_ratio * (m.inertia_isg * (isg_speed - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
+
+        if self._segments[self.segment(self.x[2])][2] != 0.0:
+            if len(history) == long_span + 1:
+                self._unload(*implied_over(long_span))
+            return
+        if len(history) < span + 1:
+            return
+        implied, _ = implied_over(span)
         if abs(implied) < self.tuning.lash_anchor_nm:
             return
         for a, b, slope, offset in self._segments:
@@ -283,6 +298,27 @@ class Eskf:
                     self.P[2, 2] = max(self.P[2, 2], (0.2 * abs(implied) / slope) ** 2)
                     self.anchors += 1
                     return
+
+    def _unload(self, implied: float, isg_torque: float) -> None:
+        """The converse of the anchor: θ̂ says the teeth are loaded, but the ISG accelerates as if
+        nothing held it (the ISG side carries < unloaded_nm while it pushes with more than
+        unloaded_push_nm): the teeth are crossing the gap.  After a run-down they may rest on the
+        far flank, which θ̂ (reset on the flank of the last torque) cannot know; θ̂ then goes to the
+        gap's edge on the flank the push drives them to (the chain then carries T ≈ −i·T_ISG),
+        with the gap's half-width as σ.  Default plant, 3 starts with 0.8 s idle: third start's
+        RMSE 9.32 → 3.64 N·m with the true parameters (9.81 → 4.20 learned); 5 drivetrains × 4
+        idle times (0.3-1.2 s), starts 2-3: 2.06 → 1.88 % of the peak (noisy 2.39 → 2.32 %); the
+        15 drivetrains' first starts unchanged."""
+        t = self.tuning
+        if abs(implied) >= t.unloaded_nm or abs(isg_torque) * self.model.gear_ratio <= t.unloaded_push_nm \
+                or abs(self.shaft_torque(self.x[2])) <= t.lash_anchor_nm:
+            return
+        for a, b, slope, _ in self._segments:
+            if slope == 0.0:
+                self.x[2] = a if isg_torque > 0 else b
+                self.P[2, 2] = max(self.P[2, 2], (0.5 * (b - a)) ** 2)
+                self.anchors += 1
+                return
 
     def _limit_twist(self) -> None:
         """Hold θ̂ where |T_shf| = torque_limit.  A model that contradicts the sensors (a gear

@@ -89,3 +89,12 @@ def test_lash_anchor_at_200_hz_is_not_fooled_by_the_teeth_impact():
     = 1.1 % of the peak (over one interval it was 35.6 N·m, the twist anchored in stage 2)."""
     r = ex.run_starts(PARAMS, starts=1, cycle_s=0.005, disturbances=replace(NOISE, seed=3))[0]
     assert r.rmse < 0.03 * r.peak, (r.rmse, r.peak)
+
+
+def test_third_start_after_a_run_down_finds_the_lash():
+    """After a run-down the teeth may rest on the far flank; when the ISG then pushes and the
+    ISG side shows no chain torque, the ESKF moves the twist into the gap (Eskf._unload).
+    Default plant, 0.8 s idle, true parameters: the third start's RMSE 3.64 N·m = 1.3 % of the
+    peak (9.32 N·m before)."""
+    third = ex.run_starts(PARAMS, starts=3, idle_s=0.8, learn=False)[2]
+    assert third.rmse < 0.025 * third.peak, (third.rmse, third.peak)
