@@ -97,8 +97,9 @@ GAP_CAUSES = {
     "RMSE after learning from 20 % off vs true params": "the learned i is ~0.004 % off (the sweep's "
         "clean i error is 0.004-0.005 %), and the ESKF is that sensitive to i: the twist integrates "
         "ω_ISG·Δ(1/i) and the filter puts the ISG-side residual on the ISG speed, not the twist, which "
-        "shifts its idle torque by ~1.2 N·m (a twist-rate bias state did not help: 4.31 → 4.29 N·m); "
-        "with i exact, the learned Keq, J_ISG and J_ICE give 3.88 against 3.85 N·m (+0.8 %)",
+        "shifts its idle torque by ~1.2 N·m (a twist-rate bias state did not help: 4.31 → 4.29 N·m "
+        "at the time); with i exact, the learned Keq, J_ISG and J_ICE give 4.04 against 4.01 N·m "
+        "(+0.7 %)",
 }
 
 
