@@ -36,8 +36,9 @@ class AnalysisConfig:
     # intercepts absorb unevenly.  15 drivetrains, mean |error| clean Keq 0.67 → 0.53 %, J_ISG
     # 1.00 → 0.62 %; 20 noise seeds each: Keq 3.07 → 2.89 %, J_ISG 2.55 → 2.44 %, J_ICE 4.24 →
     # 4.06 %; default plant with 10 % of the input frames lost (8 seeds × 2 starts) Keq 4.5 → 1.6 %,
-    # J_ISG 4.2 → 1.3 %.  It moves i by +0.004 % on the default plant (the sweep's i error is
-    # 0.004-0.005 % either way), and the ESKF is that sensitive to i: see README, method notes.
+    # J_ISG 4.2 → 1.3 %.  It moves i by −0.004 % on the default plant (the sweep's i error is
+    # 0.004-0.005 % either way), and the ESKF is that sensitive to i: reports/paper.md, the
+    # after-learning row.
     known_damper_damping: bool = True
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
