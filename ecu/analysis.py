@@ -131,6 +131,20 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
     c_known = model.damper_damping if config.known_damper_damping else 0.0
+
+    def fit_isg(engine_speed, ratio, rows, weight, lost_sigma=None):
+        """The ISG-side fit on T_ISG + C·θ̇/i (θ̇ = ω_ICE − ω_ISG/i with this pass's i, known to
+        ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
+        u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio)
+        (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
+                                              damping=config.fit_damping, stiffness_weight=weight,
+                                              lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma)
+        rejected = None
+        if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
+            rejected = LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
+                                      % (th[0], th[1], th[2]), condition=cond, rows_isg=n_isg)
+        return u_fit, (th, std, cond), n_isg, rejected
+
     th = std = cond = None
     previous = None
     for _ in range(6):
@@ -150,15 +164,10 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         if rows_isg.sum() < bounds.min_rows:
             return LearningResult(False, f"too few loaded samples while cranking "
                                          f"(stage 2: {int(r2.sum())}, stage 1: {int(r1.sum())})")
-        # T_ISG + C·θ̇/i, θ̇ = ω_ICE − ω_ISG/i with this pass's i (known to ~0.01 % after pass 1)
-        u_fit = u + (c_known / ratio) * (m_e - m_i / ratio)
-        (th, std, cond), n_isg = fit_isg_side(ts, m_e, m_i, u_fit, rows_isg & (has_both if config.fit_damping else True),
-                                              damping=config.fit_damping, stiffness_weight=weight,
-                                              lost=lost_e, lost_isg=lost_i)
+        u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, weight)
+        if rejected is not None:
+            return rejected
         j_isg, alpha, beta = th[0], th[1], th[2]
-        if not (alpha > 0 and beta > 0 and j_isg > 0):
-            return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
-                                  % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
         ratio, keq_est = alpha / beta, alpha * alpha / beta
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
@@ -190,14 +199,10 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
             usable = (sigma < MAX_CORRECTION_SIGMA) & (np.abs(correction) < 5 * MAX_CORRECTION_SIGMA)
             correction, sigma = np.where(usable, correction, 0.0), np.where(usable, sigma, math.inf)
             m_e_fit = m_e + correction
-            u_fit = u + (c_known / ratio) * (m_e_fit - m_i / ratio)
-            (th, std, cond), n_isg = fit_isg_side(ts, m_e_fit, m_i, u_fit, rows_isg, stiffness_weight=weight,
-                                                  lost=lost_e, lost_isg=lost_i, lost_sigma=sigma)
-            j_isg, alpha, beta = th[0], th[1], th[2]
-            if not (alpha > 0 and beta > 0 and j_isg > 0):
-                return LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
-                                      % (j_isg, alpha, beta), condition=cond, rows_isg=n_isg)
-            ratio = alpha / beta
+            u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e_fit, ratio, rows_isg, weight, sigma)
+            if rejected is not None:
+                return rejected
+            j_isg, ratio = th[0], th[1] / th[2]
         m_e = m_e_fit
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:

@@ -253,7 +253,7 @@ class Eskf:
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         self._limit_twist()
         if seen[1] and math.isfinite(isg_torque):
-            self._anchor_in_gap(ts, isg_torque, isg_speed)
+            self._check_lash(ts, isg_torque, isg_speed)
         else:
             self._isg_history = []
 
@@ -263,9 +263,10 @@ class Eskf:
         lost speed."""
         return float(self.x_post[4]), float(self.x_post[5])
 
-    def _anchor_in_gap(self, ts: float, isg_torque: float, isg_speed: float) -> None:
-        """Inside the backlash gap the chain torque does not depend on θ, so no innovation can move
-        θ̂ (zero Jacobian): a wrong flank at crank start would persist.  When θ̂ is in the gap but
+    def _check_lash(self, ts: float, isg_torque: float, isg_speed: float) -> None:
+        """Where the teeth are in the lash, from the ISG side.  Inside the backlash gap the chain
+        torque does not depend on θ, so no innovation can move θ̂ (zero Jacobian): a wrong flank
+        at crank start would persist.  When θ̂ is in the gap but
         the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds
         ANCHOR_SPAN_S apart (and the mean torque between), θ̂ is re-anchored on the
         characteristic at that torque.  Outside the gap, the converse check (_unload)."""

@@ -187,6 +187,30 @@ def _sinc2(x):
     return out
 
 
+def _step_rows(j: int, n_samples: int) -> np.ndarray:
+    """Λ(H_j) per kernel row: the kernel average of the unit step at sample j (what a speed error
+    at j does to every later angle, per unit of T·δ)."""
+    step = np.zeros(n_samples)
+    step[j:] = 1.0
+    return kernel_average(step)
+
+
+def _difference_rows(j: int, n_samples: int) -> np.ndarray:
+    """∂(m[k+1] − m[k])/∂m[j] per kernel row r ↔ k = r+1: +1 in row j−2, −1 in row j−1."""
+    out = np.zeros(n_samples - 2)
+    for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
+        if 0 <= r < len(out):
+            out[r] = sign
+    return out
+
+
+def _torque_rows(j: int, n_samples: int) -> np.ndarray:
+    """∂ū/∂u[j] per kernel row: interval_kernel_mean's weights of sample j."""
+    impulse = np.zeros(n_samples)
+    impulse[j] = 1.0
+    return interval_kernel_mean(impulse)
+
+
 def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray, with_samples: bool = False) -> list:
     """Columns for the angle offsets that lost samples leave: a speed lost at sample j is an
     estimate, and its error δ shifts every later angle by T·δ, so in kernel rows the angle
@@ -201,9 +225,7 @@ def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray, with_sam
             continue
         basis = [np.ones(len(rows))]
         for j in np.flatnonzero(lost):
-            step = np.zeros(len(lost))
-            step[j:] = 1.0
-            col = kernel_average(step)[rows]
+            col = _step_rows(j, len(lost))[rows]
             if np.ptp(col) == 0.0 or np.linalg.matrix_rank(np.column_stack(basis + [col])) <= len(basis):
                 continue
             basis.append(col)
@@ -222,19 +244,11 @@ def lost_isg_columns(lost_isg: np.ndarray, sel: np.ndarray, ts: float, g_torque:
     The products with the coefficients g_u = 1/J_ISG, g_β = β/J_ISG are taken from the previous
     solve (fit_isg_side iterates).  Unlike a free angle offset, δ is tied to the rows around the
     loss, so the block of rows keeps one intercept."""
-    n = len(lost_isg) - 2
+    n_samples = len(lost_isg)
     out = []
     for j in np.flatnonzero(lost_isg):
-        local = np.zeros(n)
-        for r, sign in ((j - 2, -1.0), (j - 1, 1.0)):
-            if 0 <= r < n:
-                local[r] = sign / ts
-        step = np.zeros(len(lost_isg))
-        step[j:] = 1.0
-        speed = local - g_angle * weight * ts * kernel_average(step)
-        impulse = np.zeros(len(lost_isg))
-        impulse[j] = 1.0
-        torque = g_torque * interval_kernel_mean(impulse)
+        speed = -_difference_rows(j, n_samples) / ts - g_angle * weight * ts * _step_rows(j, n_samples)
+        torque = g_torque * _torque_rows(j, n_samples)
         out += [c for c in (speed, torque) if np.any(c[sel] != 0.0)]
     return out
 
@@ -311,11 +325,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
             sig = abs(g[1]) * wb * ts * float(lost_sigma[j])
             if math.isfinite(sig) and sig > 0:
                 prior[q, first + q] = sigma_rows / sig
-        prior = prior[np.any(prior != 0, axis=1)]
-        if len(prior):
-            g, cov, cond = _lstsq(np.vstack([rows(x), prior]), np.r_[y, np.zeros(len(prior))])
-        else:
-            prior = None
+        prior = prior[np.any(prior != 0, axis=1)] if np.any(prior) else None
 
     def solve(extra):
         xs = rows(np.column_stack([x] + extra))
@@ -324,6 +334,9 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         pr = np.zeros((len(prior), xs.shape[1]))
         pr[:, :x.shape[1]] = prior
         return _lstsq(np.vstack([xs, pr]), np.r_[y, np.zeros(len(pr))])
+
+    if prior is not None:
+        g, cov, cond = solve([])
 
     if lost_isg is not None and np.any(lost_isg) and np.all(np.isfinite(g[:3])):
         for _ in range(iterations):
@@ -411,11 +424,10 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
     sigma = np.full(len(m_e), math.inf)
     near_e = [j for j in np.flatnonzero(lost_e) if sel[max(j - 2, 0):min(j, n)].any()]
     near_i = [j for j in np.flatnonzero(lost_i) if sel[max(j - 3, 0):min(j + 1, n)].any()]
+    sigma_ice = lambda cov: {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}
     if not (near_e or near_i) or not np.all(np.isfinite(theta)):
-        return (theta, {"inertia_ice": float(math.sqrt(max(cov[0, 0], 0.0)))}, cond), int(clean_rows.sum()), \
-            (delta, sigma)
+        return (theta, sigma_ice(cov), cond), int(clean_rows.sum()), (delta, sigma)
     rows = row_operator(sel, pairs=True)
-    impulse = np.eye(len(m_e))
     full, keep = theta, []
     for _ in range(iterations):
         j_ice, c1 = theta[0], theta[2]
@@ -425,19 +437,10 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
             dphase += k * (-a_n * np.cos(k * phi) + b_n * np.sin(k * phi)) * att
         extra = []
         for j in near_e:
-            col = np.zeros(n)
-            for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
-                if 0 <= r < n:
-                    col[r] += j_ice * sign / ts - 0.5 * c1
-            step = np.zeros(len(m_e))
-            step[j:] = 1.0
-            extra.append(col + dphase * ts * kernel_average(step))
+            diff = _difference_rows(j, len(m_e))
+            extra.append(j_ice * diff / ts - 0.5 * c1 * np.abs(diff) + dphase * ts * _step_rows(j, len(m_e)))
         for j in near_i:
-            col = np.zeros(n)
-            for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
-                if 0 <= r < n:
-                    col[r] = i * inertia_isg * sign / ts
-            extra += [col, -i * interval_kernel_mean(impulse[j])]
+            extra += [i * inertia_isg * _difference_rows(j, len(m_e)) / ts, -i * _torque_rows(j, len(m_e))]
         kept = _independent(x, extra, rows)
         keep = [any(c is k for k in kept) for c in extra]
         full, cov, cond = _lstsq(rows(np.column_stack([x] + kept)), rows(y), rows.adjacent)
@@ -455,8 +458,7 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
         d, v = full[index[q]], var[index[q]]
         if math.isfinite(d) and math.isfinite(v):
             delta[j], sigma[j] = d, math.sqrt(max(v, 0.0))
-    sigma_ice = float(math.sqrt(max(cov[0, 0], 0.0)))
-    return (theta, {"inertia_ice": sigma_ice}, cond), int(sel.sum()), (delta, sigma)
+    return (theta, sigma_ice(cov), cond), int(sel.sum()), (delta, sigma)
 
 
 def two_dof_mode(keq, gear_ratio, inertia_isg, inertia_ice, shaft_damping=0.0,
