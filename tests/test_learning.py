@@ -24,17 +24,23 @@ def first_start():
     return report.window, report.model_before, reduce_to_2dof(params.drivetrain)
 
 
+def with_bad_fills(window, lost_e, lost_i, rng, speed_sigma: float, torque_sigma: float):
+    """The window with those samples marked lost and their values off by N(0, σ): the speeds
+    (rad/s) of the lost channel, and the ISG torque (N·m) with the ISG channel."""
+    noise = lambda sigma: sigma * rng.standard_normal(len(window.t))
+    return dataclasses.replace(window, engine_speed=window.engine_speed + lost_e * noise(speed_sigma),
+                               isg_speed=window.isg_speed + lost_i * noise(speed_sigma),
+                               isg_torque=window.isg_torque + lost_i * noise(torque_sigma),
+                               filled=lost_e | lost_i, filled_engine=lost_e, filled_isg=lost_i)
+
+
 def corrupt(window, seed: int, fraction: float = 0.1):
     """A window where `fraction` of each channel's samples were lost and filled badly: speeds
     ±0.6 rad/s off (the ESKF fill's own error), the ISG torque ±10 N·m off."""
     rng = np.random.default_rng(seed)
     n = len(window.t)
     lost_e, lost_i = rng.random(n) < fraction, rng.random(n) < fraction
-    noise = lambda sigma: sigma * rng.standard_normal(n)
-    return dataclasses.replace(window, engine_speed=window.engine_speed + lost_e * noise(0.6),
-                               isg_speed=window.isg_speed + lost_i * noise(0.6),
-                               isg_torque=window.isg_torque + lost_i * noise(10.0),
-                               filled=lost_e | lost_i, filled_engine=lost_e, filled_isg=lost_i)
+    return with_bad_fills(window, lost_e, lost_i, rng, 0.6, 10.0)
 
 
 def errors(lr, truth) -> dict:
@@ -163,10 +169,7 @@ def test_heavy_random_loss_never_raises_and_what_is_accepted_is_within_its_sigma
             a = int(rng.integers(0, n - 15))
             b = a + int(rng.integers(1, 15))
             lost_e[a:b] = lost_i[a:b] = True
-        w = dataclasses.replace(window, engine_speed=window.engine_speed + lost_e * rng.normal(0, 2, n),
-                                isg_speed=window.isg_speed + lost_i * rng.normal(0, 2, n),
-                                isg_torque=window.isg_torque + lost_i * rng.normal(0, 20, n),
-                                filled=lost_e | lost_i, filled_engine=lost_e, filled_isg=lost_i)
+        w = with_bad_fills(window, lost_e, lost_i, rng, 2.0, 20.0)
         lr = analyse(w, model, AnalysisConfig()).learning
         if lr.accepted:
             learned += 1
