@@ -40,10 +40,18 @@ class AnalysisConfig:
     # 0.004-0.005 % either way), and the ESKF is that sensitive to i: reports/paper.md, the
     # after-learning row.
     known_damper_damping: bool = True
+    # the ISG's drag δ·ω_ISG (design datum DrivetrainModel.isg_damping) likewise, on the other
+    # side of the equation: 15 drivetrains (ESKF q_T,ISG = 50), clean Keq 0.53 → 0.44 %, i 0.005
+    # → 0.002 %, J_ICE 0.61 → 0.48 %, J_ISG 0.64 → 0.70 %; 20 noise seeds each: Keq 2.90 → 2.98 %,
+    # J_ISG 2.41 → 2.47 % (their bias under noise, −1.0 %, grows to −1.3 %), the second start's
+    # RMSE 1.88 → 1.85 % of the peak.
+    known_isg_damping: bool = True
     engine_rows_rpm: tuple[float, float] = (30.0, 1000.0)
     compression_orders: tuple[int, ...] = (2, 4, 6)
     max_fn_vs_peak: float = 0.4        # |f_n − f_peak|/f_peak above this: inconsistent, reject
                                        # (transient peaks sit up to 25 % off f_n: 9.75 Hz mode, 7.3 Hz peak)
+    max_model_vs_learned: float = 0.25  # the ESKF's model's mode this far off the identified one:
+                                        # the start's torque estimate is not used for its resonance
     detrend: str = "highpass"          # quasi-static torque out before the CWT (see ecu.cwt)
     excitation_order: float | None = None   # search only near this engine order (None: global max)
     main_order: float = 2.0            # the engine's main excitation order (4-cyl, 4-stroke)
@@ -131,11 +139,12 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
     c_known = model.damper_damping if config.known_damper_damping else 0.0
+    d_known = model.isg_damping if config.known_isg_damping else 0.0
 
     def fit_isg(engine_speed, ratio, rows, weight, lost_sigma=None):
         """The ISG-side fit on T_ISG + C·θ̇/i (θ̇ = ω_ICE − ω_ISG/i with this pass's i, known to
         ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
-        u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio)
+        u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
                                               damping=config.fit_damping, stiffness_weight=weight,
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma)
@@ -210,7 +219,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th,
                                              (r2 if r2.sum() >= bounds.min_rows else rows_isg) & has_both)) \
             / (alpha / beta)
-        delta = gamma / (alpha / beta)
+        delta = gamma / (alpha / beta) + d_known
     ratio, keq = alpha / beta, alpha * alpha / beta
     if rows_ice_effective < 3 + 2 * len(orders) + 4:
         # not enough unfired data: J_ICE is left to the resonance peak
@@ -333,6 +342,17 @@ def _analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig, t0:
         if fn > 0.74 * fs / 2:
             learning = replace(learning, accepted=False,
                                reason=f"the identified mode ({fn:.2f} Hz) is too close to the sample-rate limit")
+    elif learning.accepted and res.reason is None and \
+            abs(fn / model.natural_frequency_hz - 1.0) > config.max_model_vs_learned:
+        # the torque estimate ran on a model whose mode is far from the one this start shows: its
+        # scalogram is not the drivetrain's (a damper 10x softer than the nominal one, 4.6 Hz
+        # against 14.5: the nominal ESKF's estimate, 130 % RMSE, peaked at 5.96 Hz); the next
+        # start runs on the learned set
+        why = (f"the torque estimate ran on a model with its mode at {model.natural_frequency_hz:.2f} Hz, "
+               f"{100 * abs(fn / model.natural_frequency_hz - 1):.0f} % off the identified {fn:.2f} Hz")
+        reasons.append(f"no resonance: {why}")
+        res = cwt.Resonance(math.nan, math.nan, math.nan, (math.nan, math.nan), math.nan,
+                            (math.nan, math.nan), res.peak_bin_hz, res.grid_hz, why)
     elif learning.accepted and res.reason is None and estimate_ok and abs(fn - res.frequency_hz) > config.max_fn_vs_peak * res.frequency_hz:
         learning = replace(learning, accepted=False, reason=f"natural frequency {fn:.2f} Hz inconsistent with "
                                                             f"the resonance at {res.frequency_hz:.2f} Hz")

@@ -2,7 +2,7 @@
 
 State x = [ω_ICE, ω_ISG, θ_shf, f]  (rad/s, rad/s, rad, N·m), input u = T_ISG (N·m):
     J_ICE·ω̇_ICE = −T_shf(θ_shf) + f        f: engine torque + model error, a random walk
-    J_ISG·ω̇_ISG = T_shf(θ_shf)/i + T_ISG
+    J_ISG·ω̇_ISG = T_shf(θ_shf)/i + T_ISG − δ·ω_ISG   δ: the ISG's drag (design datum)
     θ̇_shf = ω_ICE − ω_ISG/i
 and T̂_shf = T_shf(θ̂_shf) (eq. 13; = Keq·θ̂ for the paper's linear chain).  T_shf is the chain
 characteristic of `ecu.model` (lash + two damper stages; piecewise affine), so within one
@@ -26,11 +26,19 @@ Covariance update in Joseph form, symmetrised.
 Tuning (tools/paper.py --tune; default drivetrain, 100 Hz, three consecutive starts, damper-
 torque RMSE over the start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine
 torque pulsates at twice the crank frequency by ±100 N·m; flat for 1e5…1e8); model-error
-torques q_T = 300 on J_ICE and 100 (N·m)²/s on J_ISG; twist random walk q_θ = 0.01 rad²/s (the
+torques q_T = 300 on J_ICE and 50 (N·m)²/s on J_ISG (below); twist random walk q_θ = 0.01 rad²/s (the
 kinematics θ̇ = ω_ICE − ω_ISG/i amplify a gear-ratio error by the ISG speed: 0.02 % of i is
 0.03 rad/s at 3000 rpm); σ = 0.5 rpm per speed (quantisation 0.125 rpm is 0.036 rpm rms).
 Measured RMSE, starts 1/2/3: q_T,ISG = 100, q_θ = 0.01: 2.58/4.58/2.93 N·m; q_θ = 0.001:
 2.63/5.49/12.05; q_T,ISG = 300, q_θ = 0.01: 2.59/5.34/15.59; q_T,ISG = 10: 4.66/4.62/2.50.
+Retuned once the model carried the ISG's drag (DrivetrainModel.isg_damping), which had been an
+ISG-side torque error of ~1 N·m that a loose q_T,ISG let the ISG speed absorb: 15 drivetrains,
+first start, mean RMSE % of the peak clean / noisy (8 seeds): (q_T,ISG, q_θ) = (100, 0.01)
+0.69 / 1.54; (50, 0.01) 0.87 / 1.37 (chosen); (30, 0.01) 1.07 / 1.31; (200, 0.01) 0.64 / 1.84;
+(100, 0.03) 0.83 / 1.37 (but the clean resonance max 1.02 → 1.07 %); (100, 0.003) 0.66 / 1.76;
+(70, 0.02) 0.86 / 1.35; (50, 0.005) 0.80 / 1.46.  Default drivetrain, three starts, 0.4 / 0.8 s
+idle, clean: q_T,ISG = 100 1.60/3.67/4.07 and 1.60/4.94/3.35 N·m; 50 1.84/3.11/5.88 and
+1.84/4.30/3.02 (noisy, seed 1: 4.72/3.55/7.97, 4.72/4.64/2.72 → 4.38/3.10/5.55, 4.38/3.68/2.68).
 """
 from __future__ import annotations
 
@@ -58,7 +66,7 @@ UNLOAD_SPAN_S = 0.02
 class EskfTuning:
     q_disturbance: float = 2.5e6     # (N·m)²/s, random-walk density of f
     q_torque: float = 300.0          # (N·m)²/s, model-error torque on J_ICE
-    q_torque_isg: float = 100.0      # (N·m)²/s, model-error torque on J_ISG
+    q_torque_isg: float = 50.0       # (N·m)²/s, model-error torque on J_ISG
     q_twist: float = 1e-2            # rad²/s, kinematic model error of θ̇ (e.g. a wrong gear ratio)
     speed_sigma_rpm: float = 0.5     # measurement noise σ of each speed
     discretisation: str = "exact"    # exact | euler
@@ -96,9 +104,9 @@ def segment_model(model: DrivetrainModel, slope: float, offset: float):
     a[1, 2] = slope / (ji * i)
     a[2, 0], a[2, 1] = 1.0, -1.0 / i
     c = model.damper_damping if damped(model, slope) else 0.0
-    # T_shf = slope·θ + offset + C·θ̇, θ̇ = ω_ICE − ω_ISG/i
+    # T_shf = slope·θ + offset + C·θ̇, θ̇ = ω_ICE − ω_ISG/i; the ISG's drag −δ·ω_ISG
     a[0, 0], a[0, 1] = -c / je, c / (i * je)
-    a[1, 0], a[1, 1] = c / (ji * i), -c / (ji * i * i)
+    a[1, 0], a[1, 1] = c / (ji * i), -c / (ji * i * i) - model.isg_damping / ji
     a[4, 0] = a[5, 1] = 1.0                     # ξ̇ = ω (interval integrals)
     b = np.zeros((6, 2))
     b[1, 0] = 1.0 / ji

@@ -5,7 +5,10 @@ gear ratio i, J_ISG (kg·m², referred to the ISG speed), J_ICE (kg·m²).
 
 Design data that the ECU is configured with and does not learn: the gear backlash θg, the
 damper's two stages (K1, K2, limit θd) and its viscous damping C, all from Table 1 / the damper
-drawing.  The damper torque is T(θ) + C·θ̇ while the teeth are in contact: the plant's true
+drawing, and the ISG rotor's drag δ (N·m·s/rad: bearing and windage loss, δ·ω_ISG, from the
+motor's loss data; the torque the ISG reports is its air-gap torque).  The drag is ~1 N·m at
+3000 rpm, but left out it is an ISG-side torque error that the observer and the learning can
+only put on the twist (see `isg_damping` below).  The damper torque is T(θ) + C·θ̇ while the teeth are in contact: the plant's true
 damper torque includes the damping term (C·θ̇ peaks at ~15 N·m during a start), which an
 undamped model can only follow through the dynamics (15-drivetrain sweep, clean, first start:
 RMSE 1.12 → 0.91 % of the peak, see ecu.eskf.damped).  They give the
@@ -43,6 +46,12 @@ class DrivetrainModel:
     damper_stiffness_stage1: float = 1409.602   # N·m/rad (damper drawing)
     damper_stiffness_stage2: float = 1600.0     # N·m/rad (Table 1)
     damper_damping: float = 1.7             # N·m·s/rad, the damper's viscous damping C (damper drawing)
+    # N·m·s/rad, the ISG rotor's drag δ·ω_ISG (motor loss data).  Without it (default plant, the
+    # same data): the learned i is 41 ppm off (5 ppm with it), which the twist integral turns into
+    # ~1 N·m at idle; damper-torque RMSE of three starts 2.35 / 3.83 / 6.27 → 1.84 / 3.11 / 5.88 N·m;
+    # with δ 50 % off (0.0015 / 0.0045) 1.95 / 3.34 / 5.99 and 2.03 / 3.31 / 6.00 N·m.  Fitting δ
+    # as a regressor instead is collinear with the angle terms (clean Keq 0.44 → 1.03 %, sweep).
+    isg_damping: float = 0.003
     chain: str = "piecewise"                # piecewise | linear (paper)
 
     LEARNED = ("keq", "gear_ratio", "inertia_isg", "inertia_ice")

@@ -54,7 +54,7 @@ class Drivetrain:
     C45: float = 2.0      # mesh damping, only while the teeth are in contact
     C56: float = 2.0
     Ce1: float = 0.05     # engine internal (absolute) damping
-    Ce6: float = 0.003    # ISG internal damping (≈1 N·m drag at 3000 rpm; not in the 2-DOF model)
+    Ce6: float = 0.003    # ISG internal damping (≈1 N·m drag at 3000 rpm; the ECU's DrivetrainModel.isg_damping)
     gear_ratio: float = 2.1      # i: ω5 = i·ω4 in mesh
     damper_limit_angle: float = 0.08   # θd, rad
     backlash_angle: float = 0.0175     # θg, rad (half gap: no torque for |φ4 − φ5/i| ≤ θg)

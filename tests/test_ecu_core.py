@@ -21,11 +21,11 @@ LINEAR = DrivetrainModel(chain="linear")
 
 
 def _two_dof_run(model, ts=0.01, duration=1.5):
-    """Exact 2-DOF response (fine RK45) to a smooth ISG torque and a crank-periodic engine
-    torque; returns mean speeds and mean torque per interval, and the true shaft torque."""
+    """Exact 2-DOF response (fine RK45, the model's ISG drag included) to a smooth ISG torque
+    and a crank-periodic engine torque; returns mean speeds and mean torque per interval, and the true shaft torque."""
     from scipy.integrate import solve_ivp
 
-    i, ji, je, k = model.gear_ratio, model.inertia_isg, model.inertia_ice, model.keq
+    i, ji, je, k, drag = model.gear_ratio, model.inertia_isg, model.inertia_ice, model.keq, model.isg_damping
 
     def torque_isg(t):
         return 80.0 + 30.0 * np.sin(2 * np.pi * 3 * t)
@@ -33,7 +33,7 @@ def _two_dof_run(model, ts=0.01, duration=1.5):
     def rhs(t, z):
         we, wi, th, pe, pi_, ui = z
         f = -40.0 - 45.0 * np.sin(2 * pe)
-        return [(-k * th + f) / je, (k * th / i + torque_isg(t)) / ji, we - wi / i, we, wi, torque_isg(t)]
+        return [(-k * th + f) / je, (k * th / i + torque_isg(t) - drag * wi) / ji, we - wi / i, we, wi, torque_isg(t)]
 
     t = np.arange(0.0, duration + ts / 2, ts)
     sol = solve_ivp(rhs, (0, t[-1]), [0, 0, 0, 0, 0, 0], t_eval=t, rtol=1e-10, atol=1e-12, max_step=1e-4)
@@ -96,7 +96,7 @@ def test_learning_recovers_a_2dof_consistent_plant_within_half_a_percent():
     truth = reduce_to_2dof(dt)
     model = DrivetrainModel(keq=truth.keq, gear_ratio=truth.gear_ratio, inertia_isg=truth.inertia_isg,
                             inertia_ice=truth.inertia_ice, backlash_angle=1e-9,
-                            damper_stiffness_stage1=1600.0, damper_damping=0.0)
+                            damper_stiffness_stage1=1600.0, damper_damping=0.0, isg_damping=0.0)
     reports = [e for e in _pipeline_run(replace(base, drivetrain=dt), model) if isinstance(e, StartReport)]
     lr = reports[0].analysis.learning
     assert lr.accepted, lr.reason

@@ -34,7 +34,7 @@ def observer_model(params: PlantParams, chain: str = "piecewise") -> DrivetrainM
                            inertia_ice=red.inertia_ice, backlash_angle=dt.backlash_angle,
                            damper_limit_angle=dt.damper_limit_angle,
                            damper_stiffness_stage1=dt.K23_stage1, damper_stiffness_stage2=dt.K23_stage2,
-                           damper_damping=dt.C23,
+                           damper_damping=dt.C23, isg_damping=dt.Ce6,
                            chain=chain)
 
 
