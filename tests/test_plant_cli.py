@@ -208,6 +208,7 @@ def start_plant(group, *args):
 def test_real_bus_cycle_time_and_e2e():
     group = unique_group()
     rx = listener(group)
+    clocks = (time.time(), time.monotonic())
     try:
         proc = start_plant(group, *SHORT)
         frames, deadline = [], time.monotonic() + 30
@@ -220,6 +221,10 @@ def test_real_bus_cycle_time_and_e2e():
         out, err = proc.communicate(timeout=10)
     finally:
         rx.shutdown()
+    # the receive timestamps are wall-clock time, the plant's deadlines monotonic: where the wall
+    # clock is being slewed (seen here: +0.5 %, 12 ms over the run) one plant cycle is
+    # 10 ms × this rate on the timestamps
+    wall_rate = (time.time() - clocks[0]) / (time.monotonic() - clocks[1])
     assert proc.returncode == 0 and err == ""
     ev = events(out)
     assert ev[0] == {"event": "ready", "interface": "udp_multicast", "channel": group,
@@ -236,9 +241,10 @@ def test_real_bus_cycle_time_and_e2e():
     for fid in IDS:
         ts = np.array([f.timestamp for f in frames if f.arbitration_id == fid])
         err_ms = np.diff(ts) * 1e3 - 10.0
-        span_ms = (ts[-1] - ts[0]) * 1e3 - 10.0 * (len(ts) - 1 + done["late_cycles"])
+        span_ms = (ts[-1] - ts[0]) * 1e3 - 10.0 * wall_rate * (len(ts) - 1 + done["late_cycles"])
         summary = (f"0x{fid:X}: median {np.median(err_ms):+.3f} ms, "
-                   f"p90 |err| {np.percentile(np.abs(err_ms), 90):.3f} ms, span {span_ms:+.3f} ms")
+                   f"p90 |err| {np.percentile(np.abs(err_ms), 90):.3f} ms, span {span_ms:+.3f} ms "
+                   f"(wall clock at {wall_rate - 1:+.2%} of monotonic)")
         assert abs(np.median(err_ms)) < 0.5, summary
         assert np.percentile(np.abs(err_ms), 90) < 5.0, summary
         assert abs(span_ms) < 5.0, summary
