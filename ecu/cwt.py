@@ -231,6 +231,24 @@ def _vertex(l3):
     return d, 0.5 * d * (l3[2] - l3[0]) + 0.5 * curv * d * d
 
 
+def _vertex_2d(u3, l33):
+    """Vertex (u, d, log-peak) of the quadratic l = c0 + c1·u + c2·d + c3·u² + c4·u·d + c5·d²
+    fitted (least squares) to log|W| on the 3 × 3 cells around the peak: relative scales u3
+    by sample offsets d = −1, 0, 1.  None where it has no maximum inside them (a stationary
+    tone: flat in d, where the 1-D parabolas are exact)."""
+    uu, dd = np.meshgrid(np.asarray(u3, float), np.array([-1.0, 0.0, 1.0]), indexing="ij")
+    uu, dd = uu.ravel(), dd.ravel()
+    basis = lambda a, b: np.array([np.ones_like(a), a, b, a * a, a * b, b * b])
+    c = np.linalg.lstsq(basis(uu, dd).T, np.asarray(l33, float).ravel(), rcond=None)[0]
+    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+    if not (hess[0, 0] < 0 and np.linalg.det(hess) > 1e-12 * abs(hess[0, 0] * hess[1, 1])):
+        return None
+    u_pk, d_pk = np.linalg.solve(hess, -c[1:3])
+    if abs(d_pk) > 1.0:
+        return None
+    return float(u_pk), float(d_pk), float(c @ basis(np.array(u_pk), np.array(d_pk)))
+
+
 def _crossing(u3, l3, level, i):
     """u where the parabola through (u3, l3) equals `level`, inside [u3[i], u3[i+1]]."""
     lo, hi = sorted((u3[i], u3[i + 1]))
@@ -263,8 +281,9 @@ def find_resonance(x, fs, voices_per_octave=15, f_min=None, f_max=None, omega0=6
     mode (order tracking), so that the onset of cranking (a step, broadband) or the engine's
     later firing cannot pose as the resonance.  None: the paper's global maximum.
 
-    frequency_hz: 3-point parabola of log|W| vs scale s at the peak time (exact for a tone);
-    amplitude: exp(parabola peak) plus a 3-point time-parabola gain; time_s likewise refined;
+    frequency_hz, amplitude, time_s: the vertex of a quadratic in (s, t) fitted to log|W| on the
+    3 × 3 cells around the peak (_vertex_2d); where it has none (a stationary tone) a 3-point
+    parabola of log|W| vs scale s at the peak time (exact for a tone) and one in time;
     band_hz: half-power (-3 dB, |W| = peak/sqrt(2)) band of the |W| profile across frequency
     at the peak time, crossings found on a parabola in s through the 3 bins around each
     crossing (nan if the profile does not drop to -3 dB inside the COI/grid);
@@ -323,6 +342,14 @@ def find_resonance(x, fs, voices_per_octave=15, f_min=None, f_max=None, omega0=6
     u_pk = float(np.clip(-a1 / (2 * a2), u[k - 1], u[k + 1])) if a2 < 0 else 0.0
     log_pk = float(np.polyval([a2, a1, a0], u_pk))
     dt, gain = (0.0, 0.0) if n in (0, x.size - 1) else _vertex(np.log(mag[k, n - 1:n + 2]))
+    # the peak of |W| over the time-scale plane, not the scale parabola at the peak's sample: on a
+    # ridge that drifts in frequency (a start's transient) the latter jumps with the sample grid
+    joint = None if n in (0, x.size - 1) else \
+        _vertex_2d(u[k - 1:k + 2], np.log(np.maximum(mag[k - 1:k + 2, n - 1:n + 2], 1e-300)))
+    if joint is not None:
+        u_pk, dt, log_joint = joint
+        u_pk = float(np.clip(u_pk, u[k - 1], u[k + 1]))
+        gain = log_joint - log_pk
     level, ok = log_pk - 0.5 * math.log(2.0), mask[:, n]
     edges = []
     for step in (-1, 1):                                 # -1: towards higher frequency

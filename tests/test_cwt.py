@@ -139,6 +139,23 @@ def test_gaussian_burst(fs, dur, f, sd):
     assert 0 < r.frequency_hz / f - 1 < 2 / (sd * w) ** 2
 
 
+@pytest.mark.parametrize("fs", [100, 200, 500])
+def test_chirp_burst_peak_does_not_depend_on_the_sample_grid(fs):
+    """A burst whose frequency drifts (14 Hz + 8 Hz/s, as a start's transient does) delayed by
+    fractions of a sample: the peak of |W| over the time-scale plane is the same signal
+    feature, so its frequency must not move.  Read at the peak's sample (the scale parabola
+    alone) it moved by 0.32 % at 100 Hz, jumping back as the peak crossed to the next sample;
+    the 3 × 3 vertex: 0.001 %."""
+    def burst(delay):
+        t = np.arange(int(1.2 * fs)) / fs - delay / fs
+        return np.exp(-0.5 * ((t - 0.6) / 0.12) ** 2) * np.sin(2 * np.pi * (14 * t + 4 * t * t))
+    f = [find_resonance(burst(d), fs, 15, f_min=5.0, f_max=0.74 * fs / 2, detrend="linear").frequency_hz
+         for d in np.linspace(0.0, 1.0, 11)]
+    assert max(f) - min(f) < 2e-4 * np.mean(f)
+    # the ridge at the envelope's peak: 14 + 8·0.6 = 18.8 Hz, plus the burst's 1/(sd·w)² bias
+    assert np.mean(f) == pytest.approx(18.8 * (1 + 1 / (0.12 * 2 * np.pi * 18.8) ** 2), rel=2e-3)
+
+
 @pytest.mark.parametrize("fs,dur", [(50, 1.0), (100, 1.0), (200, 2.0)])
 @pytest.mark.parametrize("zeta,tol", [(0.02, 0.01), (0.05, 0.025)])
 def test_decaying_sinusoid(fs, dur, zeta, tol):
