@@ -26,8 +26,13 @@ class AnalysisConfig:
     # ISG rows need |T̂| > margin·K1·θd (stage 2) or < K1·θd/margin (stage 1): the band around
     # the stage boundary is left out.  1.1 (was 1.3: a stiff damper that stays in stage 1 while
     # cranking kept 12 rows): 15 drivetrains, clean natural frequency 0.39/2.22 → 0.36/0.95 %
-    # (mean/max), noisy (20 seeds) 1.61 → 1.51 % with 266 instead of 221 of 300 starts accepted
-    stage2_margin: float = 1.1
+    # (mean/max), noisy (20 seeds) 1.61 → 1.51 % with 266 instead of 221 of 300 starts accepted.
+    # 1.05 (was 1.1; the stiff dampers, 18-22 Hz, kept 14-37 rows and their J_ISG scattered
+    # 4-6 % under noise): clean natural frequency 0.39/1.51 → 0.27/0.85 %, J_ISG max 3.68 → 1.59 %,
+    # Keq mean 0.44 → 0.56 %; noisy J_ISG 2.47 → 2.20 %, Keq 2.98 → 2.95 %, J_ICE 3.65 → 3.48 %,
+    # natural frequency 1.47/8.3 → 1.49/10.1 %, 285 instead of 276 starts accepted; 1.02: clean
+    # Keq max 4.5 %; 1.07: noisy J_ISG 2.19 % (8 seeds) but clean J_ISG max 3.8 %
+    stage2_margin: float = 1.05
     stage1_min_nm: float = 40.0        # stage-1 rows: teeth loaded (clear of the lash) …
     fit_damping: bool = False
     # the damper's viscous torque C·θ̇ (design datum DrivetrainModel.damper_damping) as a known
