@@ -41,9 +41,8 @@ class AnalysisConfig:
     # intercepts absorb unevenly.  15 drivetrains, mean |error| clean Keq 0.67 → 0.53 %, J_ISG
     # 1.00 → 0.62 %; 20 noise seeds each: Keq 3.07 → 2.89 %, J_ISG 2.55 → 2.44 %, J_ICE 4.24 →
     # 4.06 %; default plant with 10 % of the input frames lost (8 seeds × 2 starts) Keq 4.5 → 1.6 %,
-    # J_ISG 4.2 → 1.3 %.  It moves i by −0.004 % on the default plant (the sweep's i error is
-    # 0.004-0.005 % either way), and the ESKF is that sensitive to i: reports/paper.md, the
-    # after-learning row.
+    # J_ISG 4.2 → 1.3 %.  It moves i by −0.004 % on the default plant (the sweep's i error was
+    # 0.004-0.005 % either way, mostly the ISG's drag: known_isg_damping below).
     known_damper_damping: bool = True
     # the ISG's drag δ·ω_ISG (design datum DrivetrainModel.isg_damping) likewise, on the other
     # side of the equation: 15 drivetrains (ESKF q_T,ISG = 50), clean Keq 0.53 → 0.44 %, i 0.005
@@ -147,8 +146,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     d_known = model.isg_damping if config.known_isg_damping else 0.0
 
     def fit_isg(engine_speed, ratio, rows, weight, lost_sigma=None):
-        """The ISG-side fit on T_ISG + C·θ̇/i (θ̇ = ω_ICE − ω_ISG/i with this pass's i, known to
-        ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
+        """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
+        known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
         u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
                                               damping=config.fit_damping, stiffness_weight=weight,

@@ -23,8 +23,8 @@ Corrections to the paper, each selectable so that its variant stays comparable:
   plant's true damper torque does.
 Covariance update in Joseph form, symmetrised.
 
-Tuning (tools/paper.py --tune; default drivetrain, 100 Hz, three consecutive starts, damper-
-torque RMSE over the start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine
+Tuning (default drivetrain, 100 Hz, three consecutive starts, damper-torque RMSE over the
+start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine
 torque pulsates at twice the crank frequency by ±100 N·m; flat for 1e5…1e8); model-error
 torques q_T = 300 on J_ICE and 50 (N·m)²/s on J_ISG (below); twist random walk q_θ = 0.01 rad²/s (the
 kinematics θ̇ = ω_ICE − ω_ISG/i amplify a gear-ratio error by the ISG speed: 0.02 % of i is

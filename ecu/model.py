@@ -8,10 +8,11 @@ damper's two stages (K1, K2, limit θd) and its viscous damping C, all from Tabl
 drawing, and the ISG rotor's drag δ (N·m·s/rad: bearing and windage loss, δ·ω_ISG, from the
 motor's loss data; the torque the ISG reports is its air-gap torque).  The drag is ~1 N·m at
 3000 rpm, but left out it is an ISG-side torque error that the observer and the learning can
-only put on the twist (see `isg_damping` below).  The damper torque is T(θ) + C·θ̇ while the teeth are in contact: the plant's true
-damper torque includes the damping term (C·θ̇ peaks at ~15 N·m during a start), which an
-undamped model can only follow through the dynamics (15-drivetrain sweep, clean, first start:
-RMSE 1.12 → 0.91 % of the peak, see ecu.eskf.damped).  They give the
+only put on the twist (see `isg_damping` below).  The damper torque is T(θ) + C·θ̇ while the
+teeth are in contact: the plant's true damper torque includes the damping term (C·θ̇ peaks at
+~15 N·m during a start), which an undamped model can only follow through the dynamics
+(15-drivetrain sweep, clean, first start: RMSE 1.12 → 0.91 % of the peak, see
+ecu.eskf.damped).  They give the
 torque of the chain as a function of its total twist θ_shf (lash + elastic twist):
     e = dead-zone(θ_shf, θg)                     (no torque while the teeth are in the gap)
     T = Keq1·e                   for |e| ≤ e_b   (damper stage 1)

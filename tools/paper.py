@@ -28,10 +28,18 @@ NOISE = Disturbances(speed_noise_rpm=0.5, isg_disturbance_nm=2.0)   # our Fig. 1
 PARAMS = ("keq", "inertia_isg", "gear_ratio", "inertia_ice")
 
 
+# the two halves of NOISE, for the report's cause runs
+DISTURBANCE_ONLY = replace(NOISE, speed_noise_rpm=0.0)
+SPEED_NOISE_ONLY = replace(NOISE, isg_disturbance_nm=0.0)
+
+
 def _case(args):
-    """One drivetrain × seed × rate: errors of the first start and the RMSE after learning."""
-    params, seed, cycle_s, noisy = args
-    dist = replace(NOISE, seed=seed) if noisy else Disturbances(seed=seed)
+    """One drivetrain × seed × rate: errors of the first start and the RMSE after learning.
+    noise: True for NOISE, False for none, or a Disturbances (its seed is replaced)."""
+    params, seed, cycle_s, noise = args
+    if isinstance(noise, bool):
+        noise = NOISE if noise else Disturbances()
+    dist = replace(noise, seed=seed)
     res = ex.run_starts(params, starts=2, cycle_s=cycle_s, disturbances=dist)
     out = {"f_eigen": drivetrain_mode(params.drivetrain).natural_frequency_hz, "seed": seed}
     if not res:
@@ -42,8 +50,8 @@ def _case(args):
     return out
 
 
-def sweep(drivetrains, seeds, cycle_s, noisy, workers=2):
-    jobs = [(p, s, cycle_s, noisy) for p in drivetrains for s in seeds]
+def sweep(drivetrains, seeds, cycle_s, noise, workers=2):
+    jobs = [(p, s, cycle_s, noise) for p in drivetrains for s in seeds]
     if workers > 1:
         with ProcessPoolExecutor(workers) as pool:
             return list(pool.map(_case, jobs, chunksize=4))
@@ -142,6 +150,9 @@ def main(argv=None) -> int:
         "noisy_100": sweep(dts, seeds, 0.01, True, args.workers),
         "clean_50": sweep(dts, [0], 0.02, False, args.workers),
         "noisy_200": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.005, True, args.workers),
+        # the causes: each half of the noise alone
+        "disturbance_only_100": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.01, DISTURBANCE_ONLY, args.workers),
+        "speed_noise_only_100": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.01, SPEED_NOISE_ONLY, args.workers),
     }
     default = {
         "observers_clean": ex.observer_rmse(params, ex.observer_model(params)),

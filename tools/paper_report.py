@@ -29,29 +29,34 @@ def _met(value, limit):
     return "met" if value <= limit else f"**not met** (+{value - limit:.2f})"
 
 
+# (key, quantity, truth, mean target, max target, paper, run) of each summary row
+SUMMARY = (
+    ("resonance_vs_true_torque", "resonance frequency, 100 Hz, clean", "true-torque CWT peak", 0.5, 1.0, "–", "clean_100"),
+    ("resonance_vs_true_torque", "resonance frequency, 100 Hz, noisy", "true-torque CWT peak", 0.5, 1.0, "–", "noisy_100"),
+    ("resonance_vs_true_torque", "resonance frequency, 200 Hz, noisy", "true-torque CWT peak", 0.5, 1.0, "–", "noisy_200"),
+    ("resonance_vs_true_torque", "resonance frequency, 50 Hz, clean", "true-torque CWT peak", 1.0, None, "–", "clean_50"),
+    ("paper_rule_vs_true_torque", "paper's midpoint rule, 50 Hz", "true-torque CWT peak", 1.0, None, "–", "clean_50"),
+    ("resonance_vs_eigen", "resonance peak vs eigenfrequency, 100 Hz", "6-DOF eigen", None, None, "1.1 % (one case)", "clean_100"),
+    ("natural_vs_eigen", "natural frequency, 100 Hz, noisy", "6-DOF eigen", 1.0, 2.0, "1.1 % (one case)", "noisy_100"),
+    ("natural_vs_eigen", "natural frequency, 100 Hz, clean", "6-DOF eigen", 1.0, 2.0, "1.1 % (one case)", "clean_100"),
+    ("damping_vs_eigen", "damping ratio, 100 Hz, clean", "6-DOF eigen", None, None, "–", "clean_100"),
+    ("rmse_pct_of_peak", "damper-torque RMSE % of peak, clean", "true damper torque", 1.0, None, "2.08 N·m", "clean_100"),
+    ("rmse_pct_of_peak", "damper-torque RMSE % of peak, noise + disturbance", "true damper torque", 1.5, None, "2.28 N·m", "noisy_100"),
+    ("keq", "Keq, noisy", "eq. 6 (stage 2)", 3.0, None, "3.06 %", "noisy_100"),
+    ("inertia_isg", "J_ISG, noisy", "eq. 6", 1.5, None, "1.37 %", "noisy_100"),
+    ("gear_ratio", "i, noisy", "eq. 6", 0.05, None, "0.05 %", "noisy_100"),
+    ("inertia_ice", "J_ICE, noisy", "eq. 6", 5.0, None, "7.15 %", "noisy_100"),
+    ("keq", "Keq, clean", "eq. 6 (stage 2)", 3.0, None, "3.06 %", "clean_100"),
+    ("inertia_isg", "J_ISG, clean", "eq. 6", 1.5, None, "1.37 %", "clean_100"),
+    ("gear_ratio", "i, clean", "eq. 6", 0.05, None, "0.05 %", "clean_100"),
+    ("inertia_ice", "J_ICE, clean", "eq. 6", 5.0, None, "7.15 %", "clean_100"),
+)
+
+
 def summary_rows(results, default):
     """(quantity, truth, ours mean | max, target, paper, verdict) rows."""
     rows = [("quantity", "truth", "ours: mean / max (n)", "target", "paper", "verdict")]
-    for key, label, truth, lim_mean, lim_max, paper, runs in (
-            ("resonance_vs_true_torque", "resonance frequency, 100 Hz, clean", "true-torque CWT peak", 0.5, 1.0, "–", "clean_100"),
-            ("resonance_vs_true_torque", "resonance frequency, 100 Hz, noisy", "true-torque CWT peak", 0.5, 1.0, "–", "noisy_100"),
-            ("resonance_vs_true_torque", "resonance frequency, 200 Hz, noisy", "true-torque CWT peak", 0.5, 1.0, "–", "noisy_200"),
-            ("resonance_vs_true_torque", "resonance frequency, 50 Hz, clean", "true-torque CWT peak", 1.0, None, "–", "clean_50"),
-            ("paper_rule_vs_true_torque", "paper's midpoint rule, 50 Hz", "true-torque CWT peak", 1.0, None, "–", "clean_50"),
-            ("resonance_vs_eigen", "resonance peak vs eigenfrequency, 100 Hz", "6-DOF eigen", None, None, "1.1 % (one case)", "clean_100"),
-            ("natural_vs_eigen", "natural frequency, 100 Hz, noisy", "6-DOF eigen", 1.0, 2.0, "1.1 % (one case)", "noisy_100"),
-            ("natural_vs_eigen", "natural frequency, 100 Hz, clean", "6-DOF eigen", 1.0, 2.0, "1.1 % (one case)", "clean_100"),
-            ("damping_vs_eigen", "damping ratio, 100 Hz, clean", "6-DOF eigen", None, None, "–", "clean_100"),
-            ("rmse_pct_of_peak", "damper-torque RMSE % of peak, clean", "true damper torque", 1.0, None, "2.08 N·m", "clean_100"),
-            ("rmse_pct_of_peak", "damper-torque RMSE % of peak, noise + disturbance", "true damper torque", 1.5, None, "2.28 N·m", "noisy_100"),
-            ("keq", "Keq, noisy", "eq. 6 (stage 2)", 3.0, None, "3.06 %", "noisy_100"),
-            ("inertia_isg", "J_ISG, noisy", "eq. 6", 1.5, None, "1.37 %", "noisy_100"),
-            ("gear_ratio", "i, noisy", "eq. 6", 0.05, None, "0.05 %", "noisy_100"),
-            ("inertia_ice", "J_ICE, noisy", "eq. 6", 5.0, None, "7.15 %", "noisy_100"),
-            ("keq", "Keq, clean", "eq. 6 (stage 2)", 3.0, None, "3.06 %", "clean_100"),
-            ("inertia_isg", "J_ISG, clean", "eq. 6", 1.5, None, "1.37 %", "clean_100"),
-            ("gear_ratio", "i, clean", "eq. 6", 0.05, None, "0.05 %", "clean_100"),
-            ("inertia_ice", "J_ICE, clean", "eq. 6", 5.0, None, "7.15 %", "clean_100")):
+    for key, label, truth, lim_mean, lim_max, paper, runs in SUMMARY:
         mean, mx, n, total = _stats(results[runs], key)
         verdict = [v for v in (_met(mean, lim_mean) if lim_mean else None,
                                _met(mx, lim_max) if lim_max else None) if v]
@@ -73,43 +78,86 @@ def summary_rows(results, default):
     return rows
 
 
-# Why a row misses its target (measured; the code comments named hold the numbers).
+# Why a row misses its target (the cause; gaps() adds the measured breakdown of this run).
 GAP_CAUSES = {
-    "resonance frequency, 100 Hz, clean": "on one drivetrain the CWT peak of the ESKF's elastic torque "
-        "T(θ̂) sits just above the true damper torque's (which carries C·θ̇ as well); the cause is not "
-        "isolated further",
-    "resonance frequency, 100 Hz, noisy": "the 9.75 Hz drivetrain: its true torque has three near-equal "
-        "scalogram peaks (7.3, 8.7 and 11.5 Hz, 17-20 N·m), and which is highest changes with the noise "
-        "seed; the estimate's and the truth's can differ (every other start is within 2 %)",
-    "resonance frequency, 200 Hz, noisy": "the same 9.75 Hz drivetrain (its three peaks): the 4 starts "
-        "of 150 beyond 1 % are all its own, every other drivetrain's are within 1 %",
-    "natural frequency, 100 Hz, noisy": "it follows the learned set's scatter, which the unmeasured ISG "
-        "torque causes (10 seeds × 15 drivetrains: 1.36 % with the disturbance alone, 0.55 % with the "
-        "speed noise alone)",
-    "damper-torque RMSE % of peak, noise + disturbance": "mostly the unmeasured ISG torque (1.48 % with "
-        "it alone, 0.96 % with the speed noise alone, 10 seeds), and a Q/R trade-off: the tunings that "
-        "bring the noisy RMSE under 1.5 % raise the clean one above 1 % (ecu/eskf.py, tuning notes)",
+    "resonance frequency, 100 Hz, clean": "cause not isolated",
+    "resonance frequency, 100 Hz, noisy": "the 9.75 Hz drivetrain: its true torque has several "
+        "near-equal scalogram peaks (7.3, 8.4-8.8, 10.9, 11.5-11.8 Hz, 16-21 N·m), and which one is "
+        "highest changes with the noise seed, for the truth as for the estimate (whose amplitudes are "
+        "within ~1 N·m of the truth's); where the two pick different peaks the error is 10-40 %",
+    "resonance frequency, 200 Hz, noisy": "as at 100 Hz: the 9.75 Hz drivetrain's near-equal peaks",
+    "paper's midpoint rule, 50 Hz": "the paper's rule returns the midpoint of the peak bin and its larger "
+        "neighbour (bins 4.7 % apart at VPO 15), with no refinement; it is reported for comparison",
+    "natural frequency, 100 Hz, noisy": "it follows the learned set's scatter (below), which the "
+        "unmeasured ISG torque causes more than the speed noise",
+    "damper-torque RMSE % of peak, noise + disturbance": "mostly the unmeasured ISG torque, and a Q/R "
+        "trade-off (ecu/eskf.py, tuning notes)",
     "J_ISG, noisy": "the unmeasured ISG torque (20 Hz low-passed, 2 N·m σ) is a coloured equation error "
-        "of the ISG-side regression that the drivetrain responds to, so it correlates with the angle "
-        "regressors (10 seeds: J_ISG 2.63 %, Keq 3.28 % with it alone; 0.86 / 0.81 % with the speed "
-        "noise alone); the clean runs meet it",
+        "of the ISG-side regression that the drivetrain (and the ISG's speed loop) responds to, so it "
+        "correlates with the regressors; it scatters most where the crank gives few loaded rows (the "
+        "stiff dampers, whose stage boundary K1·θd is high); the clean runs meet the target",
     "Keq, noisy": "as for J_ISG (the same regression)",
-    "RMSE after learning from 20 % off vs true params": "the learned i is ~0.004 % off (the sweep's "
-        "clean i error is 0.004-0.005 %), and the ESKF is that sensitive to i: the twist integrates "
-        "ω_ISG·Δ(1/i) and the filter puts the ISG-side residual on the ISG speed, not the twist, which "
-        "shifts its idle torque by ~1.2 N·m (a twist-rate bias state did not help: 4.31 → 4.29 N·m "
-        "at the time); with i exact, the learned Keq, J_ISG and J_ICE give 4.04 against 4.01 N·m "
-        "(+0.7 %)",
+    "RMSE after learning from 20 % off vs true params": "the ESKF is sensitive to a gear-ratio error "
+        "of a few ppm (the twist integrates ω_ISG·Δ(1/i))",
 }
+CAUSE_RUNS = (("disturbance_only_100", "the ISG disturbance alone"), ("speed_noise_only_100", "the speed noise alone"))
 
 
-def gaps(rows) -> list[str]:
-    """One line per summary row that misses its target: by how much (the verdict) and why."""
+def _by_drivetrain(rows, key):
+    """{mode Hz: |errors| of its starts} (starts with a value only)."""
+    import numpy as np
+
+    out = {}
+    for r in rows:
+        v = r.get(key, math.nan)
+        if v is not None and math.isfinite(v):
+            out.setdefault(round(r["f_eigen"], 2), []).append(abs(v))
+    return {f: np.asarray(v) for f, v in sorted(out.items())}
+
+
+def breakdown(results, key, runs, lim_mean, lim_max) -> str:
+    """Where a row's misses lie, measured on this run: the starts beyond the max target by
+    drivetrain, the drivetrains whose own mean exceeds the mean target, the rest, and (noisy
+    rows) each half of the noise alone."""
+    import numpy as np
+
+    per = _by_drivetrain(results[runs], key)
+    if not per:
+        return ""
+    parts = []
+    allv = np.concatenate(list(per.values()))
+    if lim_max is not None and allv.max() > lim_max:
+        beyond = sorted(((int(np.sum(v > lim_max)), f) for f, v in per.items() if np.any(v > lim_max)), reverse=True)
+        rest = np.concatenate([v for f, v in per.items() if all(f != g for _, g in beyond)] or [np.zeros(0)])
+        parts.append(f"{int(np.sum(allv > lim_max))} of {allv.size} starts beyond {lim_max} %, on "
+                     + (f"{len(beyond)} of {len(per)} drivetrains: " if len(beyond) > 1 else "")
+                     + ", ".join(f"the {f:.2f} Hz drivetrain ({n}, up to {per[f].max():.2f} %)" for n, f in beyond[:4])
+                     + (", …" if len(beyond) > 4 else "")
+                     + (f"; the other drivetrains' mean / max {rest.mean():.2f} / {rest.max():.2f} %" if rest.size else ""))
+    if lim_mean is not None and allv.mean() > lim_mean:
+        worse = sorted(((v.mean(), f) for f, v in per.items() if v.mean() > lim_mean), reverse=True)
+        rest = np.concatenate([v for f, v in per.items() if v.mean() <= lim_mean] or [np.zeros(0)])
+        parts.append(f"mean over its starts above {lim_mean} % on {len(worse)} of {len(per)} drivetrains ("
+                     + ", ".join(f"{f:.2f} Hz {m:.2f} %" for m, f in worse[:6]) + (", …" if len(worse) > 6 else "")
+                     + ")" + (f", the other {len(per) - len(worse)}: {rest.mean():.2f} %" if rest.size else ""))
+    if runs == "noisy_100":
+        alone = [f"{what} {_stats(results[r], key)[0]:.2f} %" for r, what in CAUSE_RUNS if r in results]
+        if alone:
+            parts.append("with " + ", with ".join(alone))
+    return "; ".join(parts)
+
+
+def gaps(results, default) -> list[str]:
+    """One line per summary row that misses its target: by how much (the verdict), why, and
+    where (breakdown, measured on this run)."""
+    spec = {label: (key, runs, lim_mean, lim_max) for key, label, _t, lim_mean, lim_max, _p, runs in SUMMARY}
     out = []
-    for label, _truth, ours, _target, _paper, verdict in rows[1:]:
+    for label, _truth, ours, _target, _paper, verdict in summary_rows(results, default)[1:]:
         if "not met" in verdict:
             why = GAP_CAUSES.get(label, "cause not analysed")
-            out.append(f"- **{label}** ({verdict.replace('**', '')}; ours {ours}): {why}.")
+            where = breakdown(results, *spec[label]) if label in spec else ""
+            out.append(f"- **{label}** ({verdict.replace('**', '')}; ours {ours}): {why}"
+                       + (f".  Measured: {where}" if where else "") + ".")
     return out
 
 
@@ -135,8 +183,8 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
          "Errors are |ours/truth − 1| in % against the named truth; the first start of each run "
          "(ECU with the eq.-6 parameters) unless stated.",
          "", "## Summary", "", _table(summary_rows(results, default)), "",
-         *(["Where a target is missed, and why:", "", *gaps(summary_rows(results, default)), ""]
-           if gaps(summary_rows(results, default)) else []),
+         *(["Where a target is missed, and why:", "", *gaps(results, default), ""]
+           if gaps(results, default) else []),
          "Resonance truth: the CWT (same wavelet, VPO, detrend and COI as the ECU) of the plant's true "
          "damper torque over the ECU's start window.  The transient peak is not the natural frequency: "
          "see the 'resonance peak vs eigenfrequency' row.  Keq truth: the eq.-6 reduction in damper "
@@ -205,6 +253,8 @@ def render(params, dts, seeds, results, default, figures, elapsed) -> str:
             mean, mx, n, total = _stats(rows, key)
             cells.append(f"{_f(mean)} / {_f(mx)}" + (f" ({n}/{total})" if n < total else ""))
         L.append(f"| {name} | " + " | ".join(cells) + " |")
+    L += ["", "disturbance_only_100, speed_noise_only_100: noisy_100 with one half of the noise "
+          "(the 2 N·m ISG disturbance, or the 0.5 rpm speed noise), over half the seeds."]
     if "consistent" in default:
         L += ["", "Plants the 2-DOF model describes more exactly (default drivetrain otherwise; first start; "
               "noisy: mean / max over the seeds):", "",
