@@ -23,17 +23,20 @@ class AnalysisConfig:
     f_min_hz: float = 5.0
     f_max_hz: float = 30.0            # drivetrain modes lie in 5…25 Hz; capped at 0.74 × Nyquist too
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
-    # ISG rows need |T̂| > margin·K1·θd (stage 2) or < K1·θd/margin (stage 1): the band around
-    # the stage boundary is left out.  1.1 (was 1.3: a stiff damper that stays in stage 1 while
-    # cranking kept 12 rows): 15 drivetrains, clean natural frequency 0.39/2.22 → 0.36/0.95 %
-    # (mean/max), noisy (20 seeds) 1.61 → 1.51 % with 266 instead of 221 of 300 starts accepted.
-    # 1.05 (was 1.1; the stiff dampers, 18-22 Hz, kept 14-37 rows and their J_ISG scattered
-    # 4-6 % under noise): clean natural frequency 0.39/1.51 → 0.27/0.85 %, J_ISG max 3.68 → 1.59 %,
-    # Keq mean 0.44 → 0.56 %; noisy J_ISG 2.47 → 2.20 %, Keq 2.98 → 2.95 %, J_ICE 3.65 → 3.48 %,
-    # natural frequency 1.47/8.3 → 1.49/10.1 %, 285 instead of 276 starts accepted; 1.02: clean
-    # Keq max 4.5 %; 1.07: noisy J_ISG 2.19 % (8 seeds) but clean J_ISG max 3.8 %
+    # ISG rows: the teeth loaded on the driving flank, the ISG-side chain torque above this in
+    # all three samples of a row.  The chain law over the rows is the continuous two-stage one
+    # (ecu.learning, module doc), so rows near and across the stage boundary need no band around
+    # it: the version with one intercept per stage and the boundary band ±5 % left out kept
+    # 14-37 rows on the stiff dampers (18-22 Hz) where it keeps ~50.  15 drivetrains, mean/max
+    # (clean; 8 noise seeds): band version (40 N·m) Keq 0.56/1.37, J_ISG 0.69/1.59, natural
+    # frequency 0.27/0.85 % (13 of 15 learned; noisy J_ISG 2.11, Keq 3.12, natural frequency
+    # 1.45/10.1 %); continuous, 40 N·m: Keq 0.84/1.80 %, all 15 (noisy J_ISG 1.57, Keq 1.75,
+    # natural frequency 0.82/2.89 %, 120 of 120); 25 N·m Keq 1.07 % (the rows by the lash pull
+    # Keq down); 60: 0.62; 80: Keq 0.48/1.36, J_ISG 0.43/0.86, natural frequency 0.35/0.92 %
+    # (noisy J_ISG 1.56, Keq 1.79, natural frequency 0.85/3.36 %); 100: J_ISG noisy 1.66 %.
+    loaded_min_nm: float = 80.0
+    # the chain-damping fit's rows: wholly in damper stage 2 (the load above this × K1·θd)
     stage2_margin: float = 1.05
-    stage1_min_nm: float = 40.0        # stage-1 rows: teeth loaded (clear of the lash) …
     fit_damping: bool = False
     # the damper's viscous torque C·θ̇ (design datum DrivetrainModel.damper_damping) as a known
     # term of the ISG-side regression: J_ISG·ω̇_ISG = T_ISG + (T_el(θ) + C·θ̇)/i.  Left out, the
@@ -136,21 +139,23 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
     # Rows on the driving flank in either damper stage, chosen from the shaft torque the ISG
     # side implies, T_shf = i·(J_ISG·ω̇_ISG − T_ISG) — not from the ESKF, which is only as good as
-    # its (possibly 20 % wrong) model — with a margin around the stage boundary K1·θd.  Stage-1
-    # rows are weighted with ρ = Keq₁/Keq₂ from the damper design (fit_isg_side), so a crank that
-    # stays in stage 1 (a stiff damper) or straddles both still identifies the stage-2 Keq.
-    # Pass 1 uses the nominal J_ISG, i, Keq; later passes the estimates, until the rows settle.
+    # its (possibly 20 % wrong) model.  Each sample instant's stage (its elastic torque against
+    # K1·θd) sets its weight ρ = Keq₁/Keq₂ or 1 and its share of the kink torque (fit_isg_side),
+    # so a crank that stays in stage 1 (a stiff damper) or straddles both identifies the stage-2
+    # Keq.  Pass 1 uses the nominal J_ISG, i, Keq; later passes the estimates, until the rows and
+    # stages settle.
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
     c_known = model.damper_damping if config.known_damper_damping else 0.0
     d_known = model.isg_damping if config.known_isg_damping else 0.0
 
-    def fit_isg(engine_speed, ratio, rows, weight, lost_sigma=None):
+    def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None):
         """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
         known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
         u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
-                                              damping=config.fit_damping, stiffness_weight=weight,
+                                              damping=config.fit_damping, sample_weight=chain[0],
+                                              sample_torque=chain[1],
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma)
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
@@ -164,20 +169,21 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         shaft = ratio * (j_isg * dm_i - u)
         sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking
         load = sign * shaft
-        stage2 = unfired & (load > config.stage2_margin * t_b)
-        stage1 = unfired & (load > config.stage1_min_nm) & (load < t_b / config.stage2_margin)
         k1, k2 = model.damper_stiffness_stage1, model.damper_stiffness_stage2
         rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
-        r2, r1 = _rows(stage2), _rows(stage1)
-        rows_isg = r1 | r2
-        weight = np.where(r1, rho, 1.0)
-        if previous is not None and np.array_equal(rows_isg, previous):
+        # the stage at each sample instant, from the chain's elastic torque (the load less C·θ̇)
+        elastic = load - sign * c_known * (m_e - m_i / ratio)
+        stage2 = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]] > t_b
+        chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
+        rows_isg = _rows(unfired & (load > config.loaded_min_nm))
+        r2 = _rows(unfired & (load > config.stage2_margin * t_b))
+        if previous is not None and np.array_equal(rows_isg, previous[0]) and np.array_equal(stage2, previous[1]):
             break
-        previous = rows_isg
+        previous = rows_isg, stage2
         if rows_isg.sum() < bounds.min_rows:
-            return LearningResult(False, f"too few loaded samples while cranking "
-                                         f"(stage 2: {int(r2.sum())}, stage 1: {int(r1.sum())})")
-        u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, weight)
+            return LearningResult(False, f"too few loaded samples while cranking ({int(rows_isg.sum())} "
+                                         f"rows above {config.loaded_min_nm:g} N·m)")
+        u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, chain)
         if rejected is not None:
             return rejected
         j_isg, alpha, beta = th[0], th[1], th[2]
@@ -212,7 +218,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
             usable = (sigma < MAX_CORRECTION_SIGMA) & (np.abs(correction) < 5 * MAX_CORRECTION_SIGMA)
             correction, sigma = np.where(usable, correction, 0.0), np.where(usable, sigma, math.inf)
             m_e_fit = m_e + correction
-            u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e_fit, ratio, rows_isg, weight, sigma)
+            u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e_fit, ratio, rows_isg, chain, sigma)
             if rejected is not None:
                 return rejected
             j_isg, ratio = th[0], th[1] / th[2]

@@ -17,8 +17,12 @@ exact for cubics), ū the kernel average of the torque from its interval means
 damper stage-2 offset) and γ, δ the chain and ISG dampings (the damper's own C·θ̇ is known
 design data and enters with ū: ecu.analysis, AnalysisConfig.known_damper_damping).  No
 differentiation of noisy speeds beyond one difference, no bias at 14.5 Hz (the kernel is
-applied to both sides).  Only rows where the chain stays in one segment (damper stage 2, teeth
-on the driving flank) enter, so the chain law is affine there.
+applied to both sides).  Only rows with the teeth loaded on the driving flank enter; there the
+chain law is continuous and piecewise affine with its kink at the damper's stage torque T_b =
+K1·θd (design data): T = Keq·w·(θ − θ0) + s·T_b·(1 − 1/ρ), w = ρ = Keq₁/Keq₂ and s = 0 in stage
+1, w = s = 1 in stage 2, so with per-sample weights on the angles (Ā → kernel average of w·a)
+and the known kink torque with ū, both stages identify the one Keq, and a block of rows has one
+unknown offset θ0 whichever stages it spans (fit_isg_side: sample_weight, sample_torque).
 
 J_ICE: the paper takes it from eq. (26) with the CWT peak and the wrong eq. (25).  We use the
 engine equation while the engine is unfired: adding both equations eliminates the shaft,
@@ -223,9 +227,9 @@ def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray, with_sam
         rows = np.flatnonzero(sel & (blocks[:, b] > 0))
         if len(rows) < 2:
             continue
-        basis = [np.ones(len(rows))]
+        basis = [blocks[rows, b]]                  # the block's offset column (its row weights)
         for j in np.flatnonzero(lost):
-            col = _step_rows(j, len(lost))[rows]
+            col = _step_rows(j, len(lost))[rows] * blocks[rows, b]
             if np.ptp(col) == 0.0 or np.linalg.matrix_rank(np.column_stack(basis + [col])) <= len(basis):
                 continue
             basis.append(col)
@@ -269,7 +273,8 @@ def _independent(base: np.ndarray, extra: list[np.ndarray], rows) -> list[np.nda
 
 
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
-                 stiffness_weight=None, lost=None, lost_isg=None, iterations: int = 4, lost_sigma=None):
+                 sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
+                 lost_sigma=None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
@@ -292,15 +297,18 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
     # One intercept per contiguous block of rows: between blocks the teeth may have crossed the
     # backlash gap (the chain's offset then changes by 2·θg·Keq ≈ 55 N·m).
-    # stiffness_weight[k] (default 1): rows where the chain runs on a segment of slope ρ·Keq
-    # (damper stage 1: ρ = Keq₁/Keq₂ from the damper design) carry ρ on the angle regressors, so
-    # both stages identify one Keq (stage 2); each stage's blocks get their own intercepts.
-    w = np.ones_like(u_bar) if stiffness_weight is None else np.asarray(stiffness_weight, float)
-    cols = [u_bar, w * kernel_average(a_e), -w * kernel_average(a_i)]
+    # sample_weight[j] (default 1): the chain's slope at sample instant j relative to Keq (ρ in
+    # damper stage 1), on the angles before the kernel average, and on each block's offset term
+    # (−α·w·θ0); sample_torque[j]: the known part of T_shf/i at j (the kink's s·T_b·(1 − 1/ρ)/i),
+    # kernel-averaged into ū.  See the module doc.
+    ws = np.ones(len(m_i)) if sample_weight is None else np.asarray(sample_weight, float)
+    w = kernel_average(ws)                       # each row's weight (the lost-sample terms)
+    if sample_torque is not None:
+        u_bar = u_bar + kernel_average(np.asarray(sample_torque, float))
+    cols = [u_bar, kernel_average(ws * a_e), -kernel_average(ws * a_i)]
     if damping:
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
-    blocks = np.column_stack([block_indicators(sel & (w == v)) for v in np.unique(w[sel])]) \
-        if sel.any() else block_indicators(sel)
+    blocks = block_indicators(sel) * w[:, None]
     steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
     rows = row_operator(sel)
     # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank

@@ -27,12 +27,12 @@ def clean():
 def test_clean_start_meets_the_targets(clean):
     e = ex.errors(clean, PARAMS)
     assert abs(e["resonance_vs_true_torque"]) < 1.0          # measured −0.27 (target 0.5 mean / 1 max)
-    assert abs(e["natural_vs_eigen"]) < 0.5                   # measured −0.21 (paper 1.1)
+    assert abs(e["natural_vs_eigen"]) < 0.5                   # measured −0.07 (paper 1.1)
     assert e["rmse_pct_of_peak"] < 1.0                        # measured 0.66 (target 1.0; paper 2.08 N·m)
-    assert abs(e["keq"]) < 1.5                                # measured 0.15 (paper 3.06)
-    assert abs(e["inertia_isg"]) < 1.5                        # measured −0.31 (paper 1.37)
-    assert abs(e["gear_ratio"]) < 0.02                        # measured 0.0004 (paper 0.05)
-    assert abs(e["inertia_ice"]) < 2.0                        # measured 0.13 (paper 7.15)
+    assert abs(e["keq"]) < 1.5                                # measured −0.06 (paper 3.06)
+    assert abs(e["inertia_isg"]) < 1.5                        # measured −0.81 (paper 1.37)
+    assert abs(e["gear_ratio"]) < 0.02                        # measured 0.002 (paper 0.05)
+    assert abs(e["inertia_ice"]) < 2.0                        # measured −0.34 (paper 7.15)
 
 
 def test_noisy_starts_over_seeds():
@@ -41,10 +41,10 @@ def test_noisy_starts_over_seeds():
     mean = lambda k: float(np.nanmean([abs(r[k]) for r in rows]))
     assert all(r["accepted"] for r in rows)
     assert mean("resonance_vs_true_torque") < 1.0             # measured 0.25
-    assert mean("natural_vs_eigen") < 2.0                     # 0.50
+    assert mean("natural_vs_eigen") < 2.0                     # 0.79
     assert mean("rmse_pct_of_peak") < 2.0                     # 1.41 (target 1.5)
     assert mean("gear_ratio") < 0.05                          # 0.007
-    assert mean("keq") < 4.0 and mean("inertia_isg") < 4.0 and mean("inertia_ice") < 8.0   # 1.39, 1.19, 3.63
+    assert mean("keq") < 4.0 and mean("inertia_isg") < 4.0 and mean("inertia_ice") < 8.0   # 1.25, 1.16, 3.63
 
 
 def test_learning_from_20_percent_off_recovers_the_rmse():
@@ -52,7 +52,7 @@ def test_learning_from_20_percent_off_recovers_the_rmse():
     learned = ex.run_starts(PARAMS, model=model.scaled(1.2, 1.2, 1.2, 1.2), starts=2)
     reference = ex.run_starts(PARAMS, model=model, starts=2, learn=False)
     assert learned[0].report.analysis.learning.accepted
-    assert learned[1].rmse < 1.05 * reference[1].rmse         # measured +1.7 % (target 5 %)
+    assert learned[1].rmse < 1.05 * reference[1].rmse         # measured +3.2 % (target 5 %)
     assert learned[1].rmse < 0.05 * learned[1].peak
 
 

@@ -94,8 +94,8 @@ GAP_CAUSES = {
         "trade-off (ecu/eskf.py, tuning notes)",
     "J_ISG, noisy": "the unmeasured ISG torque (20 Hz low-passed, 2 N·m σ) is a coloured equation error "
         "of the ISG-side regression that the drivetrain (and the ISG's speed loop) responds to, so it "
-        "correlates with the regressors; it scatters most where the crank gives few loaded rows (the "
-        "stiff dampers, whose stage boundary K1·θd is high); the clean runs meet the target",
+        "correlates with the regressors (a bias of about −1 % under noise, against −0.35 % clean) and "
+        "scatters the estimate; the clean runs meet the target",
     "Keq, noisy": "as for J_ISG (the same regression)",
     "RMSE after learning from 20 % off vs true params": "the ESKF is sensitive to a gear-ratio error "
         "of a few ppm (the twist integrates ω_ISG·Δ(1/i))",
