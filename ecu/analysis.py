@@ -35,8 +35,6 @@ class AnalysisConfig:
     # Keq down); 60: 0.62; 80: Keq 0.48/1.36, J_ISG 0.43/0.86, natural frequency 0.35/0.92 %
     # (noisy J_ISG 1.56, Keq 1.79, natural frequency 0.85/3.36 %); 100: J_ISG noisy 1.66 %.
     loaded_min_nm: float = 80.0
-    # the chain-damping fit's rows: wholly in damper stage 2 (the load above this × K1·θd)
-    stage2_margin: float = 1.05
     fit_damping: bool = False
     # the damper's viscous torque C·θ̇ (design datum DrivetrainModel.damper_damping) as a known
     # term of the ISG-side regression: J_ISG·ω̇_ISG = T_ISG + (T_el(θ) + C·θ̇)/i.  Left out, the
@@ -176,7 +174,6 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         stage2 = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]] > t_b
         chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
         rows_isg = _rows(unfired & (load > config.loaded_min_nm))
-        r2 = _rows(unfired & (load > config.stage2_margin * t_b))
         if previous is not None and np.array_equal(rows_isg, previous[0]) and np.array_equal(stage2, previous[1]):
             break
         previous = rows_isg, stage2
@@ -226,8 +223,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:
         # the damping the data show beyond the known C
-        gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th,
-                                             (r2 if r2.sum() >= bounds.min_rows else rows_isg) & has_both)) \
+        gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
             / (alpha / beta)
         delta = gamma / (alpha / beta) + d_known
     ratio, keq = alpha / beta, alpha * alpha / beta

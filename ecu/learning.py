@@ -367,8 +367,10 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     return (theta, std, cond), int(sel.sum())
 
 
-def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, rows_mask) -> float:
-    """Chain damping C (N·m·s/rad) from the ISG-side residual with J_ISG, α, β, c held fixed:
+def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, rows_mask,
+                      sample_weight=None, sample_torque=None) -> float:
+    """Chain damping C (N·m·s/rad) from the ISG-side residual with J_ISG, α, β held fixed (the
+    blocks' offsets refitted; sample_weight, sample_torque as in fit_isg_side):
     J_ISG·ω̇_ISG − ū − α·Ā_E + β·Ā_I − c = (C/i)·θ̇, θ̇ ≈ m̄_E − m̄_I/i.  One regressor, so the
     collinearity that spoils a joint fit does not arise."""
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
@@ -377,9 +379,12 @@ def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, row
     sel = np.asarray(rows_mask, bool)
     a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
     dm_i = (m_i[2:] - m_i[1:-1]) / ts
+    ws = np.ones(len(m_i)) if sample_weight is None else np.asarray(sample_weight, float)
     u_bar = interval_kernel_mean(u)
-    resid = j * dm_i - u_bar - alpha * kernel_average(a_e) + beta * kernel_average(a_i)
-    blocks = block_indicators(sel)
+    if sample_torque is not None:
+        u_bar = u_bar + kernel_average(np.asarray(sample_torque, float))
+    resid = j * dm_i - u_bar - alpha * kernel_average(ws * a_e) + beta * kernel_average(ws * a_i)
+    blocks = block_indicators(sel) * kernel_average(ws)[:, None]
     if sel.sum() < blocks.shape[1] + 2:
         return 0.0                          # no rows to tell it (e.g. every other engine speed lost)
     twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
