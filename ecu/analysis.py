@@ -131,8 +131,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     lost_e, lost_i = (_block_any(v, d) for v in window.lost())
     unfired = ~fired
     # Lost samples keep their rows: the errors of their estimates are unknowns of the regressions
-    # (learning.lost_isg_columns, learning.step_columns, fit_engine_side).  has_both: rows with
-    # every value measured (the chain-damping fit, and the count of J_ICE's data).
+    # (ecu.lost_samples, learning.fit_engine_side).  has_both: rows with every value measured
+    # (the chain-damping fit, and the count of J_ICE's data).
     has_both = ~lost_i[1:-1] & ~lost_i[2:] & ~lost_e[1:-1] & ~lost_e[2:]
     t_b = model.damper_stiffness_stage1 * model.damper_limit_angle
     # Rows on the driving flank in either damper stage, chosen from the shaft torque the ISG

@@ -40,6 +40,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .kernels import interval_kernel_mean, kernel_average, sinc2
+from .lost_samples import (difference_rows, independent_columns, lost_isg_columns, step_columns, step_rows,
+                           torque_rows)
+
 
 @dataclass(frozen=True)
 class LearningResult:
@@ -165,113 +169,6 @@ def block_indicators(mask: np.ndarray) -> np.ndarray:
     return cols
 
 
-def kernel_average(a: np.ndarray) -> np.ndarray:
-    """(a[k−1] + 10·a[k] + a[k+1])/12 for k = 1…n−2."""
-    return (a[:-2] + 10.0 * a[1:-1] + a[2:]) / 12.0
-
-
-def interval_kernel_mean(u: np.ndarray) -> np.ndarray:
-    """Triangle-kernel average at t_k (k = 1…n−2) of a signal given as interval means u[k] over
-    (t_{k−1}, t_k]: (−u[k−1] + 13·u[k] + 13·u[k+1] − u[k+2])/24, the cubic through the four
-    interval means integrated over (t_k − T/2, t_k + T/2]; the last row, lacking u[k+2], falls
-    back to ½(u[k] + u[k+1]).  The plain ½(u[k] + u[k+1]) is a boxcar, not the kernel: at 14.5 Hz
-    and 100 Hz it passes 0.867 of an oscillation where the kernel passes sinc²(ωT/2) = 0.932 (the
-    rule here 0.923), and the speed-controlled ISG torque oscillates at the drivetrain mode."""
-    u = np.asarray(u, float)
-    out = 0.5 * (u[1:-1] + u[2:])
-    if len(u) >= 4:
-        out[:-1] = (-u[:-3] + 13.0 * u[1:-2] + 13.0 * u[2:-1] - u[3:]) / 24.0
-    return out
-
-
-def _sinc2(x):
-    out = np.ones_like(x)
-    nz = np.abs(x) > 1e-9
-    out[nz] = (np.sin(x[nz]) / x[nz]) ** 2
-    return out
-
-
-def _step_rows(j: int, n_samples: int) -> np.ndarray:
-    """Λ(H_j) per kernel row: the kernel average of the unit step at sample j (what a speed error
-    at j does to every later angle, per unit of T·δ)."""
-    step = np.zeros(n_samples)
-    step[j:] = 1.0
-    return kernel_average(step)
-
-
-def _difference_rows(j: int, n_samples: int) -> np.ndarray:
-    """∂(m[k+1] − m[k])/∂m[j] per kernel row r ↔ k = r+1: +1 in row j−2, −1 in row j−1."""
-    out = np.zeros(n_samples - 2)
-    for r, sign in ((j - 2, 1.0), (j - 1, -1.0)):
-        if 0 <= r < len(out):
-            out[r] = sign
-    return out
-
-
-def _torque_rows(j: int, n_samples: int) -> np.ndarray:
-    """∂ū/∂u[j] per kernel row: interval_kernel_mean's weights of sample j."""
-    impulse = np.zeros(n_samples)
-    impulse[j] = 1.0
-    return interval_kernel_mean(impulse)
-
-
-def step_columns(lost: np.ndarray, blocks: np.ndarray, sel: np.ndarray, with_samples: bool = False) -> list:
-    """Columns for the angle offsets that lost samples leave: a speed lost at sample j is an
-    estimate, and its error δ shifts every later angle by T·δ, so in kernel rows the angle
-    regressors carry δ·Λ(H_j), H_j the unit step at j: 1/12 in row j−1, 11/12 in row j, 1 after.
-    One unknown per lost sample whose step falls inside a block of rows (elsewhere the blocks'
-    own intercepts absorb it), restricted to that block; only columns that add rank are kept."""
-    n = len(lost) - 2
-    out = []
-    for b in range(blocks.shape[1]):
-        rows = np.flatnonzero(sel & (blocks[:, b] > 0))
-        if len(rows) < 2:
-            continue
-        basis = [blocks[rows, b]]                  # the block's offset column (its row weights)
-        for j in np.flatnonzero(lost):
-            col = _step_rows(j, len(lost))[rows] * blocks[rows, b]
-            if np.ptp(col) == 0.0 or np.linalg.matrix_rank(np.column_stack(basis + [col])) <= len(basis):
-                continue
-            basis.append(col)
-            full = np.zeros(n)
-            full[rows] = col
-            out.append((j, b, full) if with_samples else full)
-    return out
-
-
-def lost_isg_columns(lost_isg: np.ndarray, sel: np.ndarray, ts: float, g_torque: float, g_angle: float,
-                     weight: np.ndarray) -> list[np.ndarray]:
-    """Columns for the errors of a lost ISG sample j's estimates (speed δ, torque ε) in the
-    ω̇_ISG-form rows (row r ↔ sample k = r+1, differencing m_I[k+1] − m_I[k]): δ enters rows
-    j−2 and j−1 through the difference (∓δ/T) and every later row through the ISG angle
-    (−g_β·w·T·δ·Λ(H_j)), ε rows j−3…j through ū (g_u·ε times interval_kernel_mean's weights).
-    The products with the coefficients g_u = 1/J_ISG, g_β = β/J_ISG are taken from the previous
-    solve (fit_isg_side iterates).  Unlike a free angle offset, δ is tied to the rows around the
-    loss, so the block of rows keeps one intercept."""
-    n_samples = len(lost_isg)
-    out = []
-    for j in np.flatnonzero(lost_isg):
-        speed = -_difference_rows(j, n_samples) / ts - g_angle * weight * ts * _step_rows(j, n_samples)
-        torque = g_torque * _torque_rows(j, n_samples)
-        out += [c for c in (speed, torque) if np.any(c[sel] != 0.0)]
-    return out
-
-
-def _independent(base: np.ndarray, extra: list[np.ndarray], rows) -> list[np.ndarray]:
-    """The columns of `extra` that add rank to `base` on the regression's rows (`rows`, a
-    row_operator; greedy, in order)."""
-    unit = lambda m: m / np.maximum(np.sqrt(np.sum(m * m, axis=0)), 1e-300)
-    kept, mat = [], unit(rows(base))
-    rank = np.linalg.matrix_rank(mat, tol=1e-8)
-    for col in extra:
-        trial = np.column_stack([mat, unit(rows(col)[:, None])])
-        r = np.linalg.matrix_rank(trial, tol=1e-8)
-        if r > rank:
-            kept.append(col)
-            mat, rank = trial, r
-    return kept
-
-
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
                  sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
                  lost_sigma=None):
@@ -312,9 +209,9 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
     rows = row_operator(sel)
     # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank
-    block_cols = _independent(np.column_stack(cols), list(blocks.T), rows) or [blocks[:, 0]]
+    block_cols = independent_columns(np.column_stack(cols), list(blocks.T), rows) or [blocks[:, 0]]
     base = np.column_stack(cols + block_cols)
-    step_cols = _independent(base, [c for _, _, c in steps], rows)
+    step_cols = independent_columns(base, [c for _, _, c in steps], rows)
     steps = [st for st in steps if any(st[2] is c for c in step_cols)]
     x = np.column_stack([base] + step_cols) if step_cols else base
     y = rows(dm_i)
@@ -348,7 +245,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
 
     if lost_isg is not None and np.any(lost_isg) and np.all(np.isfinite(g[:3])):
         for _ in range(iterations):
-            extra = _independent(x, lost_isg_columns(np.asarray(lost_isg, bool), sel, ts, g[0], g[2], w), rows)
+            extra = independent_columns(x, lost_isg_columns(np.asarray(lost_isg, bool), sel, ts, g[0], g[2], w), rows)
             g_new, cov, cond = solve(extra)
             done = np.allclose(g_new[:3], g[:3], rtol=1e-6)
             g = g_new
@@ -422,7 +319,7 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
     phi = kernel_average(a_e)
     w_bar = 0.5 * (m_e[1:-1] + m_e[2:])
     cols = [dm_e, -np.ones_like(dm_e), -w_bar]
-    atts = [_sinc2(k * w_bar * ts / 2.0) for k in orders]
+    atts = [sinc2(k * w_bar * ts / 2.0) for k in orders]
     for k, att in zip(orders, atts):
         cols += [-np.sin(k * phi) * att, -np.cos(k * phi) * att]
     x = np.column_stack(cols)
@@ -450,11 +347,11 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
             dphase += k * (-a_n * np.cos(k * phi) + b_n * np.sin(k * phi)) * att
         extra = []
         for j in near_e:
-            diff = _difference_rows(j, len(m_e))
-            extra.append(j_ice * diff / ts - 0.5 * c1 * np.abs(diff) + dphase * ts * _step_rows(j, len(m_e)))
+            diff = difference_rows(j, len(m_e))
+            extra.append(j_ice * diff / ts - 0.5 * c1 * np.abs(diff) + dphase * ts * step_rows(j, len(m_e)))
         for j in near_i:
-            extra += [i * inertia_isg * _difference_rows(j, len(m_e)) / ts, -i * _torque_rows(j, len(m_e))]
-        kept = _independent(x, extra, rows)
+            extra += [i * inertia_isg * difference_rows(j, len(m_e)) / ts, -i * torque_rows(j, len(m_e))]
+        kept = independent_columns(x, extra, rows)
         keep = [any(c is k for k in kept) for c in extra]
         full, cov, cond = _lstsq(rows(np.column_stack([x] + kept)), rows(y), rows.adjacent)
         if not np.all(np.isfinite(full[:p])):
