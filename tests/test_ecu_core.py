@@ -22,7 +22,8 @@ LINEAR = DrivetrainModel(chain="linear")
 
 def _two_dof_run(model, ts=0.01, duration=1.5):
     """Exact 2-DOF response (fine RK45, the model's ISG drag included) to a smooth ISG torque
-    and a crank-periodic engine torque; returns mean speeds and mean torque per interval, and the true shaft torque."""
+    and a crank-periodic engine torque; returns mean speeds and mean torque per interval, and
+    the true shaft torque."""
     from scipy.integrate import solve_ivp
 
     i, ji, je, k, drag = model.gear_ratio, model.inertia_isg, model.inertia_ice, model.keq, model.isg_damping

@@ -145,14 +145,15 @@ def main(argv=None) -> int:
     if args.quick:
         dts, seeds = [dts[0], params, dts[-1]], [0, 1, 2]
     print(f"running {len(dts)} drivetrains × {len(seeds)} seeds …", file=sys.stderr, flush=True)
+    half = seeds[: max(1, len(seeds) // 2)]
     results = {
         "clean_100": sweep(dts, [0], 0.01, False, args.workers),
         "noisy_100": sweep(dts, seeds, 0.01, True, args.workers),
         "clean_50": sweep(dts, [0], 0.02, False, args.workers),
-        "noisy_200": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.005, True, args.workers),
+        "noisy_200": sweep(dts, half, 0.005, True, args.workers),
         # the causes: each half of the noise alone
-        "disturbance_only_100": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.01, DISTURBANCE_ONLY, args.workers),
-        "speed_noise_only_100": sweep(dts, seeds[: max(1, len(seeds) // 2)], 0.01, SPEED_NOISE_ONLY, args.workers),
+        "disturbance_only_100": sweep(dts, half, 0.01, DISTURBANCE_ONLY, args.workers),
+        "speed_noise_only_100": sweep(dts, half, 0.01, SPEED_NOISE_ONLY, args.workers),
     }
     default = {
         "observers_clean": ex.observer_rmse(params, ex.observer_model(params)),
