@@ -102,7 +102,13 @@ class Proc:
         return self.popen.returncode
 
     def wait(self, timeout: float) -> int:
-        self.popen.wait(timeout=timeout)
+        """Wait for the process to exit; a process still running after `timeout` s raises
+        TimeoutError with its last events and stderr (what it was doing when it did not stop)."""
+        try:
+            self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            raise TimeoutError(f"{self.name}: still running {timeout:.0f} s later; last events: "
+                               f"{self.events[-6:]}; stderr: {self.stderr()[-2000:]}") from None
         for t in self._threads:
             t.join(timeout=2.0)
         return self.popen.returncode
