@@ -24,11 +24,11 @@ Corrections to the paper, each selectable so that its variant stays comparable:
 Covariance update in Joseph form, symmetrised.
 
 Tuning (default drivetrain, 100 Hz, three consecutive starts, damper-torque RMSE over the
-start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine
-torque pulsates at twice the crank frequency by ±100 N·m; flat for 1e5…1e8); model-error
-torques q_T = 300 on J_ICE and 50 (N·m)²/s on J_ISG (below); twist random walk q_θ = 0.01 rad²/s (the
-kinematics θ̇ = ω_ICE − ω_ISG/i amplify a gear-ratio error by the ISG speed: 0.02 % of i is
-0.03 rad/s at 3000 rpm); σ = 0.5 rpm per speed (quantisation 0.125 rpm is 0.036 rpm rms).
+start windows): q_f = 2.5e6 (N·m)²/s random-walk density of f (the engine torque pulsates at
+twice the crank frequency by ±100 N·m; flat for 1e5…1e8); model-error torques q_T = 300 on
+J_ICE and 50 (N·m)²/s on J_ISG (below); twist random walk q_θ = 0.01 rad²/s (the kinematics
+θ̇ = ω_ICE − ω_ISG/i amplify a gear-ratio error by the ISG speed: 0.02 % of i is 0.03 rad/s at
+3000 rpm); σ = 0.5 rpm per speed (quantisation 0.125 rpm is 0.036 rpm rms).
 Measured RMSE, starts 1/2/3: q_T,ISG = 100, q_θ = 0.01: 2.58/4.58/2.93 N·m; q_θ = 0.001:
 2.63/5.49/12.05; q_T,ISG = 300, q_θ = 0.01: 2.59/5.34/15.59; q_T,ISG = 10: 4.66/4.62/2.50.
 Retuned once the model carried the ISG's drag (DrivetrainModel.isg_damping), which had been an
@@ -274,10 +274,10 @@ class Eskf:
     def _check_lash(self, ts: float, isg_torque: float, isg_speed: float) -> None:
         """Where the teeth are in the lash, from the ISG side.  Inside the backlash gap the chain
         torque does not depend on θ, so no innovation can move θ̂ (zero Jacobian): a wrong flank
-        at crank start would persist.  When θ̂ is in the gap but
-        the ISG side clearly carries torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds
-        ANCHOR_SPAN_S apart (and the mean torque between), θ̂ is re-anchored on the
-        characteristic at that torque.  Outside the gap, the converse check (_unload)."""
+        at crank start would persist.  When θ̂ is in the gap but the ISG side clearly carries
+        torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds ANCHOR_SPAN_S apart (and the
+        mean torque between), θ̂ is re-anchored on the characteristic at that torque.  Outside
+        the gap, the converse check (_unload)."""
         span = max(1, round(ANCHOR_SPAN_S / ts))
         long_span = max(2, round(UNLOAD_SPAN_S / ts))
         history = self._isg_history

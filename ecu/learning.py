@@ -169,6 +169,26 @@ def block_indicators(mask: np.ndarray) -> np.ndarray:
     return cols
 
 
+def _isg_rows(ts, m_e, m_i, u, sel, sample_weight=None, sample_torque=None):
+    """The ISG-side equation's per-row terms (rows k = 1…n−2): the differenced ISG speed
+    (m_I[k+1] − m_I[k])/T, ū (with the known chain torque), the weighted angles Ā_E, Ā_I, each
+    row's weight and its block's offset column.
+    sample_weight[j] (default 1): the chain's slope at sample instant j relative to Keq (ρ in
+    damper stage 1), on the angles before the kernel average and on each block's offset term
+    (−α·w·θ0); sample_torque[j]: the known part of T_shf/i at j (the kink's s·T_b·(1 − 1/ρ)/i),
+    kernel-averaged into ū.  One offset per contiguous block of rows: between blocks the teeth
+    may have crossed the backlash gap (the chain's offset then changes by 2·θg·Keq ≈ 55 N·m).
+    See the module doc."""
+    a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
+    ws = np.ones(len(m_i)) if sample_weight is None else np.asarray(sample_weight, float)
+    u_bar = interval_kernel_mean(u)
+    if sample_torque is not None:
+        u_bar = u_bar + kernel_average(np.asarray(sample_torque, float))
+    w = kernel_average(ws)
+    return ((m_i[2:] - m_i[1:-1]) / ts, u_bar, kernel_average(ws * a_e), kernel_average(ws * a_i), w,
+            block_indicators(sel) * w[:, None])
+
+
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
                  sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
                  lost_sigma=None):
@@ -185,27 +205,13 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     coefficients hold J_ISG and β).
     """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
-    a_e = np.cumsum(m_e) * ts
-    a_i = np.cumsum(m_i) * ts
-    dm_i = (m_i[2:] - m_i[1:-1]) / ts
-    u_bar = interval_kernel_mean(u)
     sel = np.asarray(rows_mask, bool)
     # the differenced speed (the noisy term) is the dependent variable, so speed noise does not
     # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
-    # One intercept per contiguous block of rows: between blocks the teeth may have crossed the
-    # backlash gap (the chain's offset then changes by 2·θg·Keq ≈ 55 N·m).
-    # sample_weight[j] (default 1): the chain's slope at sample instant j relative to Keq (ρ in
-    # damper stage 1), on the angles before the kernel average, and on each block's offset term
-    # (−α·w·θ0); sample_torque[j]: the known part of T_shf/i at j (the kink's s·T_b·(1 − 1/ρ)/i),
-    # kernel-averaged into ū.  See the module doc.
-    ws = np.ones(len(m_i)) if sample_weight is None else np.asarray(sample_weight, float)
-    w = kernel_average(ws)                       # each row's weight (the lost-sample terms)
-    if sample_torque is not None:
-        u_bar = u_bar + kernel_average(np.asarray(sample_torque, float))
-    cols = [u_bar, kernel_average(ws * a_e), -kernel_average(ws * a_i)]
+    dm_i, u_bar, angle_e, angle_i, w, blocks = _isg_rows(ts, m_e, m_i, u, sel, sample_weight, sample_torque)
+    cols = [u_bar, angle_e, -angle_i]
     if damping:
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
-    blocks = block_indicators(sel) * w[:, None]
     steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
     rows = row_operator(sel)
     # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank
@@ -274,14 +280,8 @@ def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, row
     j, alpha, beta = theta[0], theta[1], theta[2]
     i = alpha / beta
     sel = np.asarray(rows_mask, bool)
-    a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
-    dm_i = (m_i[2:] - m_i[1:-1]) / ts
-    ws = np.ones(len(m_i)) if sample_weight is None else np.asarray(sample_weight, float)
-    u_bar = interval_kernel_mean(u)
-    if sample_torque is not None:
-        u_bar = u_bar + kernel_average(np.asarray(sample_torque, float))
-    resid = j * dm_i - u_bar - alpha * kernel_average(ws * a_e) + beta * kernel_average(ws * a_i)
-    blocks = block_indicators(sel) * kernel_average(ws)[:, None]
+    dm_i, u_bar, angle_e, angle_i, _, blocks = _isg_rows(ts, m_e, m_i, u, sel, sample_weight, sample_torque)
+    resid = j * dm_i - u_bar - alpha * angle_e + beta * angle_i
     if sel.sum() < blocks.shape[1] + 2:
         return 0.0                          # no rows to tell it (e.g. every other engine speed lost)
     twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
