@@ -166,13 +166,26 @@ def test_a_directory_is_one_recording_per_file(log2, tmp_path):
     assert res["frames"]["read"] == 2 * 1536
 
 
+def close(a, b, rel=1e-9):
+    """Two start entries agree to rel in every number (the resampling's spline is exact at its
+    knots up to rounding)."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k], rel) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(close(x, y, rel) for x, y in zip(a, b))
+    if isinstance(a, float) and isinstance(b, float):
+        return a == pytest.approx(b, rel=rel, abs=1e-12)
+    return a == b
+
+
 def test_the_mapped_alignment_reproduces_the_contract_path(log2, ref2, tmp_path):
-    """Same-rate messages with equal timestamps: the generic alignment gives the same samples."""
+    """Same-rate messages with equal timestamps: the generic path's resampling (ecu.resample)
+    gives the same samples, up to rounding; our DBC's signals are means (sampling "mean")."""
     _, _, _, ours = analyze(tmp_path, log2, "--map", "engine_speed=EngineData.EngineSpeed")
     _, _, _, mapped = analyze(tmp_path, log2, "--unit", "engine_speed=rpm")     # not ours any more
     assert (ours["inputs"]["mode"], mapped["inputs"]["mode"]) == ("contract", "mapped")
     assert [comparable(s) for s in ours["starts"]] == [comparable(s) for s in ref2["starts"]]
-    assert [comparable(s) for s in mapped["starts"]] == [comparable(s) for s in ref2["starts"]]
+    assert close([comparable(s) for s in mapped["starts"]], [comparable(s) for s in ref2["starts"]])
 
 
 # ---- frame hygiene, starts that do not complete -----------------------------------------
@@ -298,13 +311,15 @@ def to_oem(log2, tmp_path, engine_every=1, motor_shift=0.0):
     return path, write_log(tmp_path / f"oem{engine_every}.log", out)
 
 
-def test_foreign_dbc_phase_shifted_motor(log2, ref2, tmp_path):
-    """Both messages at 10 ms, the motor's 3 ms later: the same pairs of values as our DBC; the
-    differences come from the OEM resolutions (0.25 rpm, 0.1 N·m against 0.125 rpm, 0.05 N·m).
-    Measured: resonance ≤ 0.1 %, amplitude ≤ 0.6 %, f_n ≤ 0.05 %, ζ ≤ 1.3 %, Keq, J ≤ 0.7 %."""
+def test_foreign_dbc_same_instants(log2, ref2, tmp_path):
+    """Both messages at 10 ms, sampled at the same instants, the torque a mean over the cycle
+    (--sampling): the same values as our DBC; the differences come from the OEM resolutions
+    (0.25 rpm, 0.1 N·m against 0.125 rpm, 0.05 N·m).  Measured: resonance ≤ 0.03 %, f_n ≤ 0.1 %,
+    Keq ≤ 0.3 %, J ≤ 0.8 %, ζ ≤ 2.8 %.  (A 3 ms offset of the motor's *timestamps* alone would be
+    read as a 3 ms sampling phase: timestamps cannot tell latency from phase; ecu.resample.)"""
     ref = ref2
-    dbc_path, log = to_oem(log2, tmp_path, motor_shift=0.003)
-    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP)
+    dbc_path, log = to_oem(log2, tmp_path)
+    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP, "--sampling", "motor_torque=mean")
     assert rc == 0, err
     assert res["inputs"]["mode"] == "mapped" and res["inputs"]["cycle_s"] == 0.01
     assert res["frames"]["unknown_id"] == 512 and res["frames"]["decoded"] == 1024
@@ -312,7 +327,7 @@ def test_foreign_dbc_phase_shifted_motor(log2, ref2, tmp_path):
     tol = {"resonance_frequency_hz": 0.005, "resonance_amplitude_nm": 0.02, "natural_frequency_hz": 0.005,
            "damping_ratio": 0.05, "keq": 0.02, "gear_ratio": 0.001, "inertia_isg": 0.02, "inertia_ice": 0.02}
     for a, b in zip(res["starts"], ref["starts"]):
-        assert a["t_start"] - b["t_start"] == pytest.approx(0.003, abs=1e-6)   # stamped by the motor frame
+        assert a["t_start"] == pytest.approx(b["t_start"], abs=1e-6)
         assert a["params_accepted"]
         for key, rel in tol.items():
             assert a[key] == pytest.approx(b[key], rel=rel), key
@@ -320,25 +335,24 @@ def test_foreign_dbc_phase_shifted_motor(log2, ref2, tmp_path):
     for suffix, text in ((".kcd", db.as_kcd_string()), (".sym", db.as_sym_string())):   # other formats
         other = dbc_path.with_suffix(suffix)
         other.write_text(text)
-        rc, _, err, same = analyze(tmp_path, log, "--dbc", other, *OEM_MAP)
+        rc, _, err, same = analyze(tmp_path, log, "--dbc", other, *OEM_MAP, "--sampling", "motor_torque=mean")
         assert rc == 0 and [comparable(s) for s in same["starts"]] == [comparable(s) for s in res["starts"]]
 
 
 def test_foreign_dbc_slower_engine_message(log2, ref2, tmp_path):
-    """Engine speed every 20 ms: each sample takes the latest engine frame (held for one motor
-    cycle).  Measured: both starts found, the learning sees a staircase engine speed and rejects
-    its parameters as too uncertain; resonance +2.3 / +10.4 % (the damper's viscous term C·θ̇
-    takes the staircase's steps at face value; without it +0.2 / +2.3 %; leaving the held
-    samples out as lost instead gives +8.8 / +21 %)."""
+    """Engine speed every 20 ms (every other 10 ms mean, so the frames misstate their own
+    period): the sample clock becomes the engine's 20 ms, the motor averaged to it.  Measured:
+    both starts found, the learning rejects both (too few loaded rows at 50 Hz); resonance
+    −10.9 / −12.7 % (its true torque's 50 Hz read differs too)."""
     ref = ref2
     dbc_path, log = to_oem(log2, tmp_path, engine_every=2)
-    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP)
+    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP, "--sampling", "motor_torque=mean")
     assert rc == 0, err
-    assert any("slower than the sample clock" in w for w in res["warnings"])
+    assert any("is averaged to the sample clock" in w for w in res["warnings"])
     assert len(res["starts"]) == 2
     for a, b in zip(res["starts"], ref["starts"]):
         assert a["t_start"] == pytest.approx(b["t_start"], abs=0.011)
-        assert a["resonance_frequency_hz"] == pytest.approx(b["resonance_frequency_hz"], rel=0.12)
+        assert a["resonance_frequency_hz"] == pytest.approx(b["resonance_frequency_hz"], rel=0.15)
         assert not a["params_accepted"]
 
 

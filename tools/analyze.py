@@ -45,11 +45,39 @@ from tools.plot import Recorder, aligned_truth, plot_starts, print_table, requir
 from tools.units import INPUTS, REQUIRED, Extract, UsageError, parse_pairs, resolve_roles
 
 TIMEOUT_CYCLES = 3.0
+# how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
+# the sender's period; a torque on the bus is the controller's value at the sample instant.
+# Our own DBC's IsgTorque is a mean (its comment): the contract path does not resample.
+DEFAULT_SAMPLING = {"engine_speed": "mean", "motor_speed": "mean", "motor_torque": "point"}
+
+
+def sampling_of(roles: dict, given: dict) -> dict:
+    """The sampling kind of each input role: --sampling, else "mean" for our contract's signals
+    (dbc/powertrain.dbc: speeds and IsgTorque are means over the cycle), else DEFAULT_SAMPLING."""
+    from ecu.resample import KINDS
+    from tools.units import CONTRACT
+    out = {}
+    for r, kind in DEFAULT_SAMPLING.items():
+        role = roles.get(r)
+        ours = role is not None and CONTRACT[r] == (role.message.name, role.signal.name)
+        out[r] = given.get(r, "mean" if ours else kind)
+    for r, kind in given.items():
+        if r not in DEFAULT_SAMPLING:
+            raise UsageError(f"--sampling: {r!r} is not a sampled input role ({', '.join(DEFAULT_SAMPLING)})")
+        if kind not in KINDS:
+            raise UsageError(f"--sampling {r}={kind}: the kind must be one of {', '.join(KINDS)}")
+    return out
 
 
 def _period(ts) -> float | None:
     d = np.diff(np.unique(ts))
     return round(float(np.median(d)), 6) if d.size else None
+
+
+def _run_length(lost: np.ndarray) -> np.ndarray:
+    """Per sample: how many samples in a row up to and including it are lost (0 where present)."""
+    count = np.cumsum(lost)
+    return count - np.maximum.accumulate(np.where(~lost, count, 0))
 
 
 class _ReplayBus(deque):
@@ -76,11 +104,13 @@ def _messages(chunk):
 class Analyzer:
     """Runs the ECU pipeline over the frames of one source after the other."""
 
-    def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02):
+    def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02,
+                 sampling: dict | None = None):
         self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
         self.extract = Extract(db, roles, strict=contract)
         self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
         self.frames, self.ever_rx = Counter(), set()     # ever_rx: input messages the ECU accepted
+        self.sampling = sampling_of(roles, sampling or {})
 
     def run(self, source: str, chunks, progress=lambda n: None) -> None:
         self.source, first = source, len(self.pipe.reports)
@@ -142,52 +172,68 @@ class Analyzer:
         self.frames.update({f"rejected:{r}": n for r, n in summary.pop("rejected").items()})
         self.frames.update({k: v for k, v in summary.items() if k not in ("read", "rejected_total")})
 
-    # ---- another DBC: aligned on the motor_torque message ----------------------------
+    # ---- another DBC: every role moved to one sample clock (ecu.resample) -------------
     def _mapped(self, cols) -> None:
+        """Each role's message has its own sample clock (period, phase, latency); the roles are
+        moved to the clock of the slowest required message (ties: engine_speed's) as interval
+        means (ecu.resample: a speed is a mean over its period, a torque a value at its sample
+        instant unless --sampling says otherwise).  A target interval that a role's frames do not
+        cover (a lost frame) is a lost sample of that channel; more than TIMEOUT_CYCLES in a row
+        is an input timeout, as in the ECU (a running start is aborted, the estimate restarts)."""
         from ecu.frames import Sample
+        from ecu.resample import fit_grid, hold_to_clock, to_clock
         roles, pipe = self.roles, self.pipe
-        clock = roles["motor_torque"].message.name
-        cycle = _period(cols[clock][0])
-        if not cycle:
+        grids = {}
+        for name, (ts, _) in cols.items():
+            if ts.size >= 2 and np.any(np.diff(ts) > 0):
+                grids[name] = fit_grid(ts)
+        if not all(roles[r].message.name in grids for r in REQUIRED):
             return
+        need = [roles[r].message.name for r in REQUIRED]
+        clock = max(need, key=lambda n: (round(grids[n].period, 6), n == roles["engine_speed"].message.name))
+        ref = grids[clock]
+        cycle = round(ref.period, 6)
+        self.clock = (clock, cycle)
         pipe.cycle_s = cycle
         pipe.eskf.warm(cycle)
-        t_c, v_c = cols[clock]
-        need = [v_c[r] for r in REQUIRED if roles[r].message.name == clock]
-        t = t_c[np.all(np.isfinite(need), axis=0)]
+        target = ref.t0 + ref.period * np.arange(ref.seq[0], ref.seq[-1] + 1)
+        for name in sorted(set(need) - {clock}):
+            if grids[name].period < ref.period / 1.5:
+                self.warnings.append(f"{name} ({1e3 * grids[name].period:.3g} ms) is averaged to the sample clock "
+                                     f"of {clock} ({1e3 * ref.period:.3g} ms)")
         series = {}
         for r in (x for x in INPUTS if x in roles):
-            ts, vals = cols[roles[r].message.name]
-            good = np.isfinite(vals[r])
-            ts_r, v_r = ts[good], vals[r][good]
-            idx = np.searchsorted(ts_r, t, "right") - 1
-            j = np.clip(idx, 0, max(ts_r.size - 1, 0))
-            age = np.where(idx >= 0, t - ts_r[j], np.inf) if ts_r.size else np.full(t.size, np.inf)
-            period = _period(ts) or cycle
-            limit = TIMEOUT_CYCLES * period + 1e-9
-            if period > 1.5 * cycle and f"{r} " not in " ".join(self.warnings):
-                self.warnings.append(f"{r} ({roles[r].message.name}, {1e3 * period:g} ms) is slower than the "
-                                     f"sample clock ({clock}, {1e3 * cycle:g} ms): its value is held between "
-                                     f"frames; the learned parameters suffer")
-            series[r] = ((v_r[j] if ts_r.size else age).tolist(), (age > limit).tolist(), roles[r].message.name)
-        prev, timed_out, restart = None, set(), True
-        for k, tk in enumerate(t.tolist()):
-            stale = {name for _, late, name in series.values() if late[k]}
-            late = stale | ({clock} if prev is not None and tk - prev > TIMEOUT_CYCLES * cycle + 1e-9 else set())
+            name = roles[r].message.name
+            g, vals = grids.get(name), cols[name][1][r]
+            if g is None:
+                series[r] = np.full(target.size, np.nan)
+            elif r == "fuel_injection":
+                series[r] = hold_to_clock(g, vals, target, TIMEOUT_CYCLES * g.period)
+            else:
+                series[r] = to_clock(g, vals, self.sampling[r], target, ref.period)
+        engine = series["engine_speed"]
+        isg = np.where(np.isfinite(series["motor_torque"]), series["motor_speed"], np.nan)
+        lost_e, lost_i = ~np.isfinite(engine), ~np.isfinite(isg)
+        late_e, late_i = _run_length(lost_e) > TIMEOUT_CYCLES, _run_length(lost_i) > TIMEOUT_CYCLES
+        prev, restart, timed_out = None, True, set()
+        for k, tk in enumerate(target.tolist()):
+            late = {roles["engine_speed"].message.name} if late_e[k] else set()
+            late |= {roles["motor_speed"].message.name} if late_i[k] else set()
             for name in sorted(late - timed_out):
                 self._aborted(pipe.abort(pipe.last_t or 0.0, f"{name} timeout"))
+            timed_out = late
             if late:
                 pipe.reset_estimator()
                 restart = True
-            n = 1 if restart or prev is None else max(1, round((tk - prev) / cycle))
-            prev, timed_out = tk, stale
-            if stale:
                 continue
-            restart = False
-            v = {r: s[0][k] for r, s in series.items()}
-            fuel = bool(v["fuel_injection"]) if "fuel_injection" in v else None
-            for ev in pipe.feed(Sample(tk, n * cycle, v["engine_speed"], v["motor_speed"], v["motor_torque"],
-                                       fuel, k)):
+            if lost_e[k] and lost_i[k]:
+                continue
+            n = 1 if restart or prev is None else k - prev
+            prev, restart = k, False
+            fuel = series.get("fuel_injection")
+            fuel = None if fuel is None or not math.isfinite(fuel[k]) else bool(fuel[k])
+            torque = float(series["motor_torque"][k]) if not lost_i[k] else math.nan
+            for ev in pipe.feed(Sample(tk, n * cycle, float(engine[k]), float(isg[k]), torque, fuel, k)):
                 if type(ev).__name__ == "StartAborted":
                     self._aborted(ev)
 
@@ -251,6 +297,9 @@ def parse_args(argv):
                    help="signal of a role: engine_speed, motor_speed, motor_torque, fuel_injection, "
                         "damper_torque_true (repeat)")
     p.add_argument("--unit", action="append", metavar="ROLE=UNIT", help="unit of a role's signal (repeat)")
+    p.add_argument("--sampling", action="append", metavar="ROLE=mean|point",
+                   help="how a mapped role was sampled: mean over the sender's period (default for speeds) "
+                        "or the value at the sample instant (default for motor_torque); repeat")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="one figure per start (-startN added when several)")
     p.add_argument("--params", metavar="PATH", help="nominal observer model (JSON/TOML), as python -m ecu")
@@ -303,7 +352,8 @@ def run(args) -> int:
     db = load_db(args.dbc)
     contract, roles = resolve_roles(db, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
                                     parse_pairs(args.unit, "--unit", "UNIT"))
-    analyzer = Analyzer(db, roles, contract, make_pipeline(args), args.tick_ms / 1000.0)
+    analyzer = Analyzer(db, roles, contract, make_pipeline(args), args.tick_ms / 1000.0,
+                        parse_pairs(args.sampling, "--sampling", "mean|point"))
     counts, warnings = FrameCounts().as_dict(), []
     from tqdm import tqdm
     with tqdm(unit=" frames", unit_scale=True, file=sys.stderr, leave=False,
