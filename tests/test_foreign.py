@@ -1,0 +1,58 @@
+"""Logs of a drivetrain simulator this project did not write (../shared/foreign-sim: its own
+integrator, engine, ISG speed loop, sensors and bus; a foreign DBC; truth files).  In-process
+tools.analyze, informed mode as the folder's README defines it: the design data exact, Keq, J_ISG
+and J_ICE 20 % low.  The bounds are ~1.5 x the errors measured at the commit that added them.
+Skipped where ../shared/foreign-sim is absent."""
+import contextlib
+import io
+import json
+from pathlib import Path
+
+import pytest
+
+from tools import analyze
+
+FOREIGN = Path(__file__).resolve().parents[1].parent / "shared" / "foreign-sim"
+pytestmark = pytest.mark.skipif(not FOREIGN.is_dir(), reason=f"{FOREIGN} absent (the foreign-vehicle logs)")
+
+
+def informed_params(truth: dict) -> dict:
+    p6, s0 = truth["params_6dof"], truth["starts"][0]
+    return dict(keq=0.8 * s0["keq"], gear_ratio=s0["gear_ratio"], inertia_isg=0.8 * s0["inertia_isg"],
+                inertia_ice=0.8 * s0["inertia_ice"], backlash_angle=p6["theta_g"], damper_limit_angle=p6["theta_d"],
+                damper_stiffness_stage1=p6["K23_1"], damper_stiffness_stage2=p6["K23_2"],
+                damper_damping=p6["C23"], isg_damping=p6["Ce6"])
+
+
+def run(name: str, tmp_path) -> tuple[dict, dict]:
+    truth = json.loads((FOREIGN / f"{name}.truth.json").read_text())
+    params, out = tmp_path / "params.json", tmp_path / "out.json"
+    params.write_text(json.dumps(informed_params(truth)))
+    args = [str(FOREIGN / truth["log_file"]), "--dbc", str(FOREIGN / Path(truth["dbc"]).name),
+            "--params", str(params), "--json", str(out), "-q"]
+    for role, sig in truth["mapping"].items():
+        args += ["--map", f"{role}={sig}"]
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert analyze.main(args) == 0
+    return truth, json.loads(out.read_text())
+
+
+# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE) at dc1eb1f
+MEASURED = {
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.66, 3.28, 0.07, 1.35, 5.88),   # engine 10 ms, motor 5 ms
+    "simB05_case05_f18p90_1start_clean": (0.17, 0.72, 3.62, 0.08, 1.35, 5.80),   # both 10 ms
+}
+
+
+@pytest.mark.parametrize("name", sorted(MEASURED))
+def test_informed_learning_on_a_foreign_drivetrain(name, tmp_path):
+    truth, res = run(name, tmp_path)
+    (start,), (true,) = res["starts"], truth["starts"]
+    assert start["params_accepted"], start["reasons"]
+    got = {"resonance": start["resonance_frequency_hz"] / true["f_res_true_torque_cwt"],
+           "natural": start["natural_frequency_hz"] / true["f2_eigen_stage2"],
+           "keq": start["keq"] / true["keq"], "i": start["gear_ratio"] / true["gear_ratio"],
+           "inertia_isg": start["inertia_isg"] / true["inertia_isg"],
+           "inertia_ice": start["inertia_ice"] / true["inertia_ice"]}
+    for (key, ratio), measured in zip(got.items(), MEASURED[name]):
+        assert abs(ratio - 1) * 100 <= max(1.5 * measured, 0.1), (key, 100 * (ratio - 1), measured)
