@@ -1,7 +1,8 @@
 """Find the engine starts in CAN logs and run the live ECU's estimator on each of them.
 
     python -m tools.analyze LOG [LOG ...] [--dbc PATH] [--map ROLE=MESSAGE.SIGNAL ...]
-                            [--unit ROLE=UNIT ...] [--json PATH] [--plot PATH.png]
+                            [--unit ROLE=UNIT ...] [--sampling ROLE=mean|point ...]
+                            [--json PATH] [--plot PATH.png]
                             [--params PATH] [--no-learn] [--vpo N] [--tick-ms MS] [-q] [--debug]
 
 LOG: a file (.asc .blf .log .trc .csv .db, .mf4 with asammdf, .gz variants), a directory or
@@ -17,12 +18,16 @@ ticks every --tick-ms, each draining the frames stamped up to it, so samples, in
 and results are those of the live ECU for the same frames.
 
 Another DBC needs --map for the required roles; units come from its unit strings unless
---unit ROLE=UNIT overrides them.  Alignment, without look-ahead: the sample clock is the
-motor_torque message; each of its frames is one sample and takes, for every other role, the
-latest value whose timestamp is <= the sample's.  dt = the median period of the clock message
-(rounded to 1 µs); a gap of n periods gives dt = n·period.  A clock gap, or a role whose latest
-value is older than 3 periods of its message, is an input timeout as in the ECU (a running start
-is aborted, the estimate restarts; stale samples are not fed).
+--unit ROLE=UNIT overrides them.  Alignment (ecu.resample): each role's message has its own sample
+clock, a regular grid fitted to its frames' timestamps (phase at their lower envelope: frames are
+late, never early); every role is moved to the clock of the slowest required message as interval
+means: a speed is a mean over its sender's period (its angle is interpolated), a torque the value
+at its sample instant (interpolated and integrated), --sampling ROLE=mean|point overrides (our
+contract's signals are means).  Timestamps cannot tell a sender's latency from its sampling
+phase: an unknown extra latency of one sender is a timing error between the shafts (0.3 ms moved
+Keq by +12 % on our plant's log).  A target interval that a role's frames do not cover is a lost
+sample of that channel; more than 3 in a row is an input timeout as in the ECU (a running start
+is aborted, the estimate restarts).
 
 Frame hygiene: error, remote and CAN FD frames, wrong DLC, unknown IDs, E2E failures (our DBC),
 values outside the DBC range are counted and reported, never decoded as data.
