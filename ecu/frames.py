@@ -44,6 +44,8 @@ from dataclasses import dataclass
 import dbc
 from dbc import e2e
 
+from .sample import Sample
+
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 MAX_PENDING = 4096           # frames held per input while its partner is awaited (4 s at 1 kHz)
 CYCLE_INTERVALS = 8         # intervals per stream that measure the actual input cycle
@@ -51,19 +53,6 @@ CYCLE_INTERVALS = 8         # intervals per stream that measure the actual input
 # on each frame of a 10 ms cycle one pair is a coin toss, the mean of 10 is wrong 3 times in 10⁵
 MIN_PAIRS = 10
 RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
-
-
-@dataclass(frozen=True)
-class Sample:
-    t: float                  # s, frame timestamp (later of the pair)
-    dt: float                 # s, interval since the previous sample (n × cycle)
-    engine_speed: float       # rad/s, mean over the interval
-    isg_speed: float          # rad/s
-    isg_torque: float         # N·m, mean applied over the interval
-    fuel_injection: bool | None
-    seq: int                  # ISG sequence number
-    resync: bool = False      # first sample after a (re)start: dt is one cycle by convention
-    cycle: float = 0.0        # s, the input cycle the sequence step stands for
 
 
 @dataclass

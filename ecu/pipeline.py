@@ -16,8 +16,8 @@ from dbc import EcuState, FaultFlag
 
 from .analysis import AnalysisConfig, StartAnalysis, Window, analyse
 from .eskf import Eskf, EskfTuning
-from .frames import Sample
 from .model import DrivetrainModel
+from .sample import Sample
 from .startup import StartConfig, StartDetector
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
@@ -101,6 +101,13 @@ class EcuPipeline:
         self._finished = None                   # (rows, t_end, cycle) of a start awaiting analysis
 
     # ------------------------------------------------------------------------------------
+    def set_input_cycle(self, cycle_s: float) -> None:
+        """The input cycle (s) the samples come at: the ESKF's discretisation is prepared for it
+        now (scipy's expm off the first sample's path).  A sample whose own cycle differs
+        switches it again."""
+        self.cycle_s = cycle_s
+        self.eskf.warm(cycle_s)
+
     def reset_estimator(self) -> None:
         """After an input timeout: the estimate restarts from the next sample."""
         self._initialised = False
@@ -137,8 +144,7 @@ class EcuPipeline:
             self._clock += sample.dt
         cycle = sample.cycle or self.cycle_s or sample.dt
         if cycle != self.cycle_s:
-            self.cycle_s = cycle
-            self.eskf.warm(cycle)
+            self.set_input_cycle(cycle)
         prev = self._history[-1] if self._history else None
         isg_torque = sample.isg_torque if has_isg else (prev[4] if prev is not None else 0.0)
         fuel = sample.fuel_injection if has_engine else self._fuel

@@ -74,8 +74,8 @@ class EcuService:
         self.db = db if db is not None else dbc.load()
         self.pipeline = pipeline
         self.decoder = InputDecoder(self.db)
-        pipeline.cycle_s = pipeline.cycle_s or self.decoder.cycle_s
-        pipeline.eskf.warm(pipeline.cycle_s)      # scipy's expm stays off the ticks
+        # scipy's expm stays off the ticks
+        pipeline.set_input_cycle(pipeline.cycle_s or self.decoder.cycle_s)
         self._warm_analysis()
         self.store = store
         self.max_starts = max_starts

@@ -71,7 +71,7 @@ def write_log(path, messages):
 def live_per_frame(path):
     """The ECU's input path frame by frame: InputDecoder in log order, then EcuPipeline."""
     decoder, pipeline = InputDecoder(), EcuPipeline()
-    pipeline.cycle_s = decoder.cycle_s
+    pipeline.set_input_cycle(decoder.cycle_s)
     for msg in iter_can_messages([path]):
         decoder.accept(msg, msg.timestamp)
         for sample in decoder.pop_samples():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ecu.eskf import Eskf, EskfTuning, discretise, segment_model
-from ecu.frames import Sample
+from ecu.sample import Sample
 from ecu.learning import two_dof_mode
 from ecu.model import DrivetrainModel
 from ecu.pipeline import EcuPipeline, StartAborted, StartReport

@@ -144,14 +144,13 @@ class Analyzer:
 
     # ---- another DBC: aligned on the motor_torque message ----------------------------
     def _mapped(self, cols) -> None:
-        from ecu.frames import Sample
+        from ecu.sample import Sample
         roles, pipe = self.roles, self.pipe
         clock = roles["motor_torque"].message.name
         cycle = _period(cols[clock][0])
         if not cycle:
             return
-        pipe.cycle_s = cycle
-        pipe.eskf.warm(cycle)
+        pipe.set_input_cycle(cycle)
         t_c, v_c = cols[clock]
         need = [v_c[r] for r in REQUIRED if roles[r].message.name == clock]
         t = t_c[np.all(np.isfinite(need), axis=0)]

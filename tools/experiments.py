@@ -15,7 +15,7 @@ import numpy as np
 from ecu import cwt
 from ecu.analysis import AnalysisConfig
 from ecu.eskf import EskfTuning
-from ecu.frames import Sample
+from ecu.sample import Sample
 from ecu.model import DrivetrainModel
 from ecu.pipeline import EcuPipeline, StartReport
 from plant.model import drivetrain_mode, reduce_to_2dof
