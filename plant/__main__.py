@@ -25,6 +25,7 @@ import numpy as np
 
 import dbc
 from dbc import bus as dbc_bus
+from dbc.errors import UsageError
 
 from . import can_front, model
 from .params import ParamsError, PlantParams, load_params
@@ -32,10 +33,6 @@ from .simulate import DEFAULT_STEP_S, Disturbances, simulate
 
 DEFAULT_CYCLE_MS = 10.0   # DBC GenMsgCycleTime of EngineData / IsgData / PlantTruth
 EXIT_USAGE = 2
-
-
-class UsageError(Exception):
-    """Bad command-line input: reported as one `error:` line, exit 2."""
 
 
 class _Parser(argparse.ArgumentParser):

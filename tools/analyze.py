@@ -41,8 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.errors import UsageError
 from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
-from tools.units import INPUTS, REQUIRED, Extract, UsageError, parse_pairs, resolve_roles
+from tools.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
 
 TIMEOUT_CYCLES = 3.0
 
@@ -265,11 +266,8 @@ def load_db(path):
     import dbc
     if path is None:
         return dbc.load()
-    from tools.decode import UsageError as DecodeError, load_database
-    try:
-        return load_database(path)
-    except DecodeError as exc:
-        raise UsageError(str(exc)) from None
+    from tools.decode import load_database
+    return load_database(path)
 
 
 def make_pipeline(args) -> Recorder:

@@ -31,16 +31,13 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.errors import UsageError
 from tools.bulkdecode import MessageDecoder
 from tools.logs import KIND_DATA, LogError, LogSource
 
 _STAT_KEYS = ("read", "decoded", "unknown_id", "dlc_mismatch", "decode_errors",
               "extended_flag_mismatch", "error_frames", "remote_frames", "fd_frames",
               "malformed_lines")
-
-
-class UsageError(Exception):
-    """Bad input other than a log: exit 2 with this message."""
 
 
 def load_database(path: str):

@@ -53,6 +53,7 @@ import can
 
 import dbc
 from dbc import e2e
+from dbc.errors import UsageError
 
 BAD_KINDS = ("crc", "counter_repeated", "counter_stale", "counter_invalid", "dlc", "range",
              "extended_id", "remote_frame", "garbage")
@@ -63,10 +64,6 @@ REASON = {"crc": "crc", "garbage": "crc", "counter_repeated": "counter_repeated"
           "remote_frame": "remote_frame", "error_frame": "error_frame",
           "unknown_id": "unknown_id", "duplicate": "counter_repeated"}
 CLASSIC_CAN_FRAMES_PER_S = 8750     # 1 Mbit/s, 8-byte frames with stuffing ≈ 114 bit each
-
-
-class UsageError(Exception):
-    pass
 
 
 class _Parser(argparse.ArgumentParser):

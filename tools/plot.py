@@ -82,7 +82,7 @@ def truth_of(rows, true, config) -> dict | None:
 
 
 def require_matplotlib():
-    from tools.units import UsageError
+    from dbc.errors import UsageError
     try:
         import matplotlib
     except ImportError:

@@ -23,6 +23,8 @@ from collections import Counter
 
 import numpy as np
 
+from dbc.errors import UsageError
+
 RPM = 2.0 * math.pi / 60.0   # rad/s per rpm (the same constant as ecu.frames)
 
 _SPEED = {
@@ -76,10 +78,6 @@ KIND = {"engine_speed": "speed", "motor_speed": "speed", "motor_torque": "torque
 CONTRACT = {"engine_speed": ("EngineData", "EngineSpeed"), "motor_speed": ("IsgData", "IsgSpeed"),
             "motor_torque": ("IsgData", "IsgTorque"), "fuel_injection": ("EngineData", "FuelInjection"),
             "damper_torque_true": ("PlantTruth", "DamperTorqueTrue")}
-
-
-class UsageError(Exception):
-    """Bad input (exit 2 in tools.analyze) with this message."""
 
 
 @dataclasses.dataclass
