@@ -18,8 +18,8 @@ from ecu.frames import InputDecoder
 from ecu.pipeline import EcuPipeline
 from ecu.service import EcuService
 from tools.analyze import main
-from tools.logs import iter_can_messages
-from tools.units import RPM, factor
+from tools.logio.readers import iter_can_messages
+from tools.logio.units import RPM, factor
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}

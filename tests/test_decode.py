@@ -1,4 +1,4 @@
-"""Tests of tools.bulkdecode (== cantools, frame by frame) and the tools.decode CLI."""
+"""Tests of tools.logio.bulkdecode (== cantools, frame by frame) and the tools.decode CLI."""
 import csv
 import math
 import subprocess
@@ -12,7 +12,7 @@ import pytest
 from cantools.database.utils import start_bit
 from hypothesis import given, settings, strategies as st
 
-from tools.bulkdecode import MessageDecoder
+from tools.logio.bulkdecode import MessageDecoder
 from tools.decode import format_column
 
 ROOT = Path(__file__).resolve().parents[1]

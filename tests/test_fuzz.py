@@ -1,5 +1,5 @@
 """Bad input off the bus: corrupt, truncated and random-byte logs of every format, random and
-huge candump lines, binary junk on stdin — for tools.logs, `python -m tools.decode` and
+huge candump lines, binary junk on stdin — for tools.logio, `python -m tools.decode` and
 `python -m tools.analyze`.  Contract: a clean outcome (0), or exit 1/2 with exactly one
 `error:` line, never a traceback, no hang, bounded memory.
 
@@ -25,7 +25,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 import dbc
-from tools.logs import LogError, LogSource, parse_candump_line
+from tools.logio.base import LogError
+from tools.logio.candump import parse_candump_line
+from tools.logio.readers import LogSource
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}

@@ -1,4 +1,4 @@
-"""Tests of tools.logs: corpus logs, the candump parser, robustness."""
+"""Tests of tools.logio: corpus logs, the candump parser, robustness."""
 import gzip
 import io
 import math
@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tools import logs
-from tools.logs import (KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, LogError, LogSource,
-                        iter_can_messages, parse_candump_line, read_frames)
+from tools.logio.base import BLOCK, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, LogError
+from tools.logio.candump import parse_candump_line
+from tools.logio.readers import LogSource, iter_can_messages, read_frames
 
 CORPUS = Path(__file__).resolve().parents[2] / "shared" / "corpus"
 
@@ -169,7 +169,7 @@ def test_malformed_huge_and_binary_lines_are_counted_not_fatal():
            "(1.0) can0 800000000#00", "(1.0) can0 12#R99", "  can0 123 [3] 01 02",
            "(1.0) can0 123 [8] 01 02 03 04 05 06 07 08 junk", "x" * 5000]
     blob = (good + "\n".join(bad) + "\n" + good).encode() + b"\x00\xff\xfe\x80junk\n\n\r\n"
-    blob += b"A" * (3 * logs._BLOCK) + b"\n" + good.encode() + b"\x80" * 10
+    blob += b"A" * (3 * BLOCK) + b"\n" + good.encode() + b"\x80" * 10
     reader, cols = text(blob)
     assert reader.counts.malformed_lines == len(bad) + 3
     assert cols["arbitration_id"].tolist() == [0x123] * 3

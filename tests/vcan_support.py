@@ -23,7 +23,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import dbc  # noqa: E402
-from tools.logs import iter_can_messages, read_frames  # noqa: E402
+from tools.logio.readers import iter_can_messages, read_frames  # noqa: E402
 
 CHANNEL = os.environ.get("VCAN_CHANNEL", "vcan0")
 VM_TOOL = Path(os.environ.get("VCANVM_TOOL", ROOT.parent / "shared" / "tools" / "run-in-vcan-vm"))
@@ -121,7 +121,7 @@ def choose_mode() -> tuple[str | None, str]:
 # ------------------------------------------------------------------------- results
 @dataclass
 class Capture:
-    """A candump -L file as arrays (tools.logs)."""
+    """A candump -L file as arrays (tools.logio)."""
     path: Path
     t: np.ndarray
     ids: np.ndarray

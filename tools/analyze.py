@@ -5,11 +5,11 @@
                             [--params PATH] [--no-learn] [--vpo N] [--tick-ms MS] [-q] [--debug]
 
 LOG: a file (.asc .blf .log .trc .csv .db, .mf4 with asammdf, .gz variants), a directory or
-``-`` (candump text on stdin), read with tools.logs.  Each source is one recording: a fresh
+``-`` (candump text on stdin), read with tools.logio.  Each source is one recording: a fresh
 input decoder per source, a start still running at its end is aborted; the estimator (and
 what it learned) carries on into the next source, as the ECU does with its store.
 
-Roles (tools.units): engine_speed, motor_speed, motor_torque (required), fuel_injection,
+Roles (tools.logio.units): engine_speed, motor_speed, motor_torque (required), fuel_injection,
 damper_torque_true (optional, the truth to validate against).  With our DBC (the default, or
 --dbc with the contract messages, and no --map/--unit other than the contract signals) the log
 is replayed into ecu.service.EcuService itself (InputDecoder + EcuPipeline) on the log's clock:
@@ -43,7 +43,7 @@ import numpy as np
 
 from dbc.errors import UsageError
 from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
-from tools.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
+from tools.logio.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
 
 TIMEOUT_CYCLES = 3.0
 
@@ -65,7 +65,7 @@ class _ReplayBus(deque):
 
 def _messages(chunk):
     import can
-    from tools.logs import KIND_ERROR, KIND_FD, KIND_REMOTE
+    from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
     for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
         if math.isfinite(ts[i]):
@@ -294,7 +294,8 @@ def _plain(o):
 
 
 def run(args) -> int:
-    from tools.logs import FrameCounts, LogSource, expand_sources
+    from tools.logio.base import FrameCounts
+    from tools.logio.readers import LogSource, expand_sources
     if args.plot:
         require_matplotlib()
     db = load_db(args.dbc)
@@ -342,7 +343,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    from tools.logs import LogError
+    from tools.logio.base import LogError
     from tools.cli import run_main
 
     return run_main(run, parse_args(argv), (LogError, UsageError))

@@ -116,8 +116,8 @@ def fixed_costs(tmp: Path, dbc_path: str) -> dict:
 
 def breakdown(log: str, dbc_path: str, out: str) -> dict:
     """In-process split of a tools.decode run: parse, decode + format, CSV assembly + write."""
-    from tools.decode import LogDecoder, _CsvSink, load_database
-    from tools.logs import LogSource
+    from tools.decode import CsvSink, LogDecoder, load_database
+    from tools.logio.readers import LogSource
 
     class _Drop:
         def write(self, *a):
@@ -136,7 +136,7 @@ def breakdown(log: str, dbc_path: str, out: str) -> dict:
         dec.feed(chunk)
     t2 = time.process_time()
     Path(out).mkdir(parents=True, exist_ok=True)
-    sink = _CsvSink(Path(out))
+    sink = CsvSink(Path(out))
     dec = LogDecoder(db, sink)
     for chunk in LogSource([log]):
         dec.feed(chunk)
@@ -180,7 +180,7 @@ def analyze(log: str) -> dict:
     """ecu.frames + ecu.pipeline over a log, as the live ECU would see it."""
     from ecu.frames import InputDecoder
     from ecu.pipeline import EcuPipeline, StartReport
-    from tools.logs import iter_can_messages
+    from tools.logio.readers import iter_can_messages
 
     t0 = time.perf_counter()
     dec = InputDecoder()

@@ -32,8 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from dbc.errors import UsageError
-from tools.bulkdecode import MessageDecoder
-from tools.logs import KIND_DATA, LogError, LogSource
+from tools.logio.base import KIND_DATA, LogError
+from tools.logio.bulkdecode import MessageDecoder
+from tools.logio.readers import LogSource
 
 _STAT_KEYS = ("read", "decoded", "unknown_id", "dlc_mismatch", "decode_errors",
               "extended_flag_mismatch", "error_frames", "remote_frames", "fd_frames",
@@ -308,7 +309,7 @@ def format_column(values: np.ndarray, present: np.ndarray | None = None,
     return table_bytes([column_cells(np.asarray(values), present, is_int)]).decode().split("\n")[:-1]
 
 
-class _CsvSink:
+class CsvSink:
     """Appends rows to DIR/<name>.csv (truncated on first use in this run)."""
 
     MAX_OPEN = 64
@@ -494,7 +495,7 @@ def run(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UsageError(f"{out}: cannot create output directory: {exc.strerror or exc}") from exc
-    sink = _ParquetSink(out) if args.format == "parquet" else _CsvSink(out)
+    sink = _ParquetSink(out) if args.format == "parquet" else CsvSink(out)
     decoder = LogDecoder(db, sink, parquet=args.format == "parquet")
     from tqdm import tqdm
     bar = tqdm(unit=" frames", unit_scale=True, file=sys.stderr, leave=False,

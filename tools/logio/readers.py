@@ -1,9 +1,10 @@
-"""Read CAN logs into chunks of numpy arrays (shared by tools.decode and tools.analyze).
+"""Read CAN logs into chunks of numpy arrays (shared by tools.decode and tools.analyze): the
+reader registry of tools.logio, which picks the format module by suffix.
 
 Sources are file paths (any suffix python-can's ``can.LogReader`` reads, plus their
 ``.gz`` variants), directories (every supported file in it, sorted by name) and ``-``
 (candump text on stdin).  Candump text (``.log``, ``.log.gz``, stdin) goes through an own
-parser (:mod:`tools.candump`) that is several times faster than python-can's; the other
+parser (:mod:`tools.logio.candump`) that is several times faster than python-can's; the other
 formats are read with python-can, whose exceptions become :class:`LogError`.
 
 Frame semantics, per row of a :class:`FrameChunk`:
@@ -24,7 +25,7 @@ Frame semantics, per row of a :class:`FrameChunk`:
 * Candump IDs with more than 3 hex digits are extended (29-bit) even when the value is below
   0x800, as candump prints them; standard IDs above 0x7FF are malformed.
 
-Malformed candump lines (including lines over :data:`MAX_LINE` bytes and binary junk) are
+Malformed candump lines (including lines over :data:`tools.logio.base.MAX_LINE` bytes and binary junk) are
 counted in :attr:`FrameCounts.malformed_lines` and skipped; blank lines are ignored.  A
 binary log that python-can fails on yields the frames read before the failure, then raises
 :class:`LogError`; a BLF shorter than its header says adds a line to ``LogSource.warnings``.
@@ -35,15 +36,14 @@ from __future__ import annotations
 import gzip
 import os
 import sys
-from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Iterable, Iterator
 
 import numpy as np
 
-from .candump import (  # noqa: F401 - re-exported: callers import these from tools.logs
-    _BLOCK, CAN_EFF_MASK, CAN_ERR_FLAG, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, MAX_LINE,
-    _read_candump, parse_candump_line)
+from .base import (COLS, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, FrameChunk, FrameCounts, LogError,
+                   make_chunk)
+from .candump import read_candump
 
 _PYCAN = (".asc", ".blf", ".csv", ".db", ".trc")
 _GZIPPABLE = (".asc", ".blf", ".csv", ".log", ".trc")
@@ -63,77 +63,17 @@ def supported_suffixes() -> list[str]:
     return plain + [s + ".gz" for s in _GZIPPABLE]
 
 
-class LogError(ValueError):
-    """An unreadable log: ``str(err) == "<path>: <reason>"`` (one line)."""
-
-    def __init__(self, path, reason: str):
-        self.path, self.reason = str(path), " ".join(str(reason).split())
-        super().__init__(f"{self.path}: {self.reason}")
-
-
-@dataclass
-class FrameCounts:
-    """Running totals over everything read so far (frames, not lines, except the last)."""
-    read: int = 0
-    data: int = 0
-    error_frames: int = 0
-    remote_frames: int = 0
-    fd_frames: int = 0
-    malformed_lines: int = 0
-
-    def add(self, kind: np.ndarray) -> None:
-        c = np.bincount(kind, minlength=4)
-        self.read += int(kind.size)
-        self.data += int(c[0]); self.error_frames += int(c[1])
-        self.remote_frames += int(c[2]); self.fd_frames += int(c[3])
-
-    def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
-
-
-@dataclass
-class FrameChunk:
-    """Frames in log order as parallel numpy arrays (see module docstring for semantics)."""
-    timestamp: np.ndarray        # float64, s
-    arbitration_id: np.ndarray   # uint32
-    is_extended: np.ndarray      # bool
-    dlc: np.ndarray              # uint8, payload bytes
-    data: np.ndarray             # uint8 (n, 8)
-    kind: np.ndarray             # uint8
-    source: str = ""
-    long_payloads: dict[int, bytes] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.kind.size)
-
-    def payload(self, i: int) -> bytes:
-        """Full payload of row ``i`` (b"" for remote frames)."""
-        if i in self.long_payloads:
-            return self.long_payloads[i]
-        return b"" if self.kind[i] == KIND_REMOTE else self.data[i, :self.dlc[i]].tobytes()
-
-
-_COLS = ("timestamp", "arbitration_id", "is_extended", "dlc", "data", "kind")
-_DTYPES = (np.float64, np.uint32, np.bool_, np.uint8, np.uint8, np.uint8)
-
-
-def _make_chunk(cols, source, long_payloads=None) -> FrameChunk:
-    arrays = [np.asarray(c, dtype=t) for c, t in zip(cols, _DTYPES)]
-    arrays[4] = arrays[4].reshape(-1, 8)
-    return FrameChunk(*arrays, source=source, long_payloads=long_payloads or {})
-
-
 def _rechunk(pieces: Iterable[FrameChunk], size: int) -> Iterator[FrameChunk]:
     """Merge/split the pieces of one source into chunks of ``size`` frames (last shorter)."""
     pending, total = [], 0
 
     def merged(parts):
-        cols = [np.concatenate([getattr(p, c) for p in parts]) for c in _COLS]
+        cols = [np.concatenate([getattr(p, c) for p in parts]) for c in COLS]
         longs, off = {}, 0
         for p in parts:
             longs.update({off + k: v for k, v in p.long_payloads.items()})
             off += len(p)
-        return _make_chunk(cols, parts[0].source, longs)
+        return make_chunk(cols, parts[0].source, longs)
 
     try:
         for piece in pieces:
@@ -141,11 +81,11 @@ def _rechunk(pieces: Iterable[FrameChunk], size: int) -> Iterator[FrameChunk]:
                 pending.append(piece); total += len(piece)
             while total >= size:
                 whole = merged(pending) if len(pending) > 1 else pending[0]
-                cols = [getattr(whole, c) for c in _COLS]
+                cols = [getattr(whole, c) for c in COLS]
                 longs = {k: v for k, v in whole.long_payloads.items() if k < size}
                 rest = {k - size: v for k, v in whole.long_payloads.items() if k >= size}
-                yield _make_chunk([c[:size] for c in cols], whole.source, longs)
-                pending = [_make_chunk([c[size:] for c in cols], whole.source, rest)]
+                yield make_chunk([c[:size] for c in cols], whole.source, longs)
+                pending = [make_chunk([c[size:] for c in cols], whole.source, rest)]
                 total -= size
     except LogError:                      # hand out what was read before the corruption
         if total:
@@ -219,7 +159,7 @@ def _read_pycan(path: Path, size: int, warnings: list[str]) -> Iterator[FrameChu
 
 def _chunk_from_lists(cols, longs, path) -> FrameChunk:
     data = np.frombuffer(b"".join(cols[4]), np.uint8)
-    chunk = _make_chunk(cols[:4] + [data, cols[5]], str(path), dict(longs))
+    chunk = make_chunk(cols[:4] + [data, cols[5]], str(path), dict(longs))
     for c in cols:
         c.clear()
     return chunk
@@ -307,7 +247,7 @@ class LogSource:
     def _pieces(self, src) -> Iterator[FrameChunk]:
         if src == "-" or hasattr(src, "read"):
             stream = src if src != "-" else (self._stdin or sys.stdin.buffer)
-            yield from _read_candump(stream, self.counts, "<stdin>" if src == "-" else "<stream>")
+            yield from read_candump(stream, self.counts, "<stdin>" if src == "-" else "<stream>")
             return
         if _log_format(src) != ".log":
             yield from _read_pycan(src, self.chunk_size, self.warnings)
@@ -315,7 +255,7 @@ class LogSource:
         gz = src.suffix.lower() == ".gz"
         try:
             with (gzip.open(src, "rb") if gz else open(src, "rb")) as stream:
-                yield from _read_candump(stream, self.counts, str(src))
+                yield from read_candump(stream, self.counts, str(src))
         except (OSError, EOFError, gzip.BadGzipFile) as exc:
             raise LogError(src, f"{type(exc).__name__}: {exc}") from exc
 

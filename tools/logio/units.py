@@ -3,7 +3,7 @@
 ``resolve_roles(db, maps, units)`` maps the roles (engine_speed, motor_speed, motor_torque;
 optional fuel_injection, damper_torque_true) to DBC signals: the contract signals when the
 DBC has them, overridden by ``--map ROLE=MESSAGE.SIGNAL``; unknown names give the near matches.
-``Extract`` decodes the role signals of log chunks at once (tools.bulkdecode) into SI units.
+``Extract`` decodes the role signals of log chunks at once (tools.logio.bulkdecode) into SI units.
 Unit strings → factors to the estimator's units (rad/s, N·m):
 
 ``factor(kind, unit)`` returns the multiplier that turns a physical value in ``unit`` into
@@ -152,7 +152,7 @@ class Extract:
     timestamps and role values in rad/s, N·m or 0/1 (NaN where a multiplexer leaves it out)."""
 
     def __init__(self, db, roles: dict, strict: bool = False):
-        from tools.bulkdecode import MessageDecoder
+        from .bulkdecode import MessageDecoder
         self.strict = strict                     # IDs as InputDecoder: 8-digit candump IDs are extended
         self.msgs = {}
         for r in roles.values():
@@ -162,7 +162,7 @@ class Extract:
         self.seen, self.good, self.stats = Counter(), Counter(), Counter()   # frames per message
 
     def feed(self, chunk) -> None:
-        from tools.logs import KIND_DATA
+        from .base import KIND_DATA
         ids, ext, data = chunk.arbitration_id.astype(np.int64), chunk.is_extended, chunk.kind == KIND_DATA
         self.stats["no_timestamp"] += int((data & ~np.isfinite(chunk.timestamp)).sum())
         data &= np.isfinite(chunk.timestamp)

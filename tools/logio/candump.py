@@ -1,26 +1,20 @@
 """Candump text parser (``candump -L``/``-l`` log format and the default view): lines
-to :class:`tools.logs.FrameChunk` arrays, in blocks, with a vectorised fast path for the
+to :class:`tools.logio.base.FrameChunk` arrays, in blocks, with a vectorised fast path for the
 usual ``(sec.frac) iface ID#DATA`` layout and a per-line parser for everything else.
 
-Frame semantics are those described in :mod:`tools.logs`, which re-exports the public names
-here; the ``KIND_*`` codes are defined here because :func:`parse_candump_line` returns them.
+Frame semantics are those described in :mod:`tools.logio.readers`; the ``KIND_*`` codes that
+:func:`parse_candump_line` returns are those of :mod:`tools.logio.base`.
 """
 from __future__ import annotations
 
 import datetime
 import re
-from typing import TYPE_CHECKING, Iterator
+from typing import Iterator
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from .logs import FrameChunk, FrameCounts
-
-CAN_ERR_FLAG = 0x20000000
-CAN_EFF_MASK = 0x1FFFFFFF
-KIND_DATA, KIND_ERROR, KIND_REMOTE, KIND_FD = 0, 1, 2, 3
-MAX_LINE = 4096            # longer candump lines are malformed
-_BLOCK = 1 << 20           # candump text is parsed in blocks of about this many bytes
+from .base import (BLOCK, CAN_EFF_MASK, CAN_ERR_FLAG, DTYPES, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, MAX_LINE,
+                   FrameChunk, FrameCounts, make_chunk)
 
 
 _HEXCHARS = b"0123456789abcdefABCDEF"
@@ -282,7 +276,6 @@ def _empty_cols():
 
 def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
     """Parse complete candump lines in ``buf`` (ending with a newline, except at EOF)."""
-    from .logs import _DTYPES, _make_chunk   # here, not at the top: tools.logs imports this module
     arr = np.frombuffer(buf, np.uint8)
     nl = np.flatnonzero(arr == 10)
     starts = np.concatenate(([0], nl + 1))
@@ -293,9 +286,9 @@ def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
     ok, *fast = _fast_block(arr, buf, starts, ends)
     rest = np.flatnonzero(~ok & (ends > starts))       # empty lines: skipped
     if rest.size == 0:
-        return _make_chunk(fast, source)
+        return make_chunk(fast, source)
     n = starts.size
-    cols = [np.zeros(n, t) for t in _DTYPES[:4]] + [np.zeros((n, 8), np.uint8), np.zeros(n, np.uint8)]
+    cols = [np.zeros(n, t) for t in DTYPES[:4]] + [np.zeros((n, 8), np.uint8), np.zeros(n, np.uint8)]
     for col, vals in zip(cols, fast):
         col[ok] = vals
     rows, results, err_rows = [], [], set()
@@ -322,14 +315,14 @@ def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
         keep[idx] = True
         new_row = np.cumsum(keep) - 1
         longs = {int(new_row[i]): p for i, p in zip(rows, payloads) if len(p) > 8}
-    return _make_chunk([c[keep] for c in cols], source, longs)
+    return make_chunk([c[keep] for c in cols], source, longs)
 
 
-def _read_candump(stream, counts: FrameCounts, source: str) -> Iterator[FrameChunk]:
+def read_candump(stream, counts: FrameCounts, source: str) -> Iterator[FrameChunk]:
     read = getattr(stream, "read1", stream.read)
     carry, skipping = b"", False
     while True:
-        block = read(_BLOCK)
+        block = read(BLOCK)
         if not block:
             break
         if skipping:                      # inside an over-long line: drop up to newline
