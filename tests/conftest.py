@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tools.procs import BusCollector, Proc, bus_args, unique_group  # noqa: E402
+from tools.rig.procs import BusCollector, Proc, bus_args, unique_group  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "corpus"
 

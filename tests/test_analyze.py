@@ -20,6 +20,7 @@ from ecu.service import EcuService
 from tools.analyze import main
 from tools.logio.readers import iter_can_messages
 from tools.logio.units import RPM, factor
+from tools.rig.replay_bus import ReplayBus
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -79,26 +80,15 @@ def live_per_frame(path):
     return [r.to_dict() for r in pipeline.reports]
 
 
-class FakeBus:
-    def __init__(self):
-        self.pending = []
-
-    def recv(self, timeout=None):
-        return self.pending.pop(0) if self.pending else None
-
-    def send(self, msg, timeout=None):
-        pass
-
-
 def live_service(path, tick_s=0.02):
     """ecu.service.EcuService itself, ticking every 20 ms of log time from the first frame."""
-    bus, events = FakeBus(), []
+    bus, events = ReplayBus(), []
     service = EcuService(bus, EcuPipeline(), emit=events.append)
     msgs = list(iter_can_messages([path]))
     k, now = 0, msgs[0].timestamp
     while k < len(msgs):
         while k < len(msgs) and msgs[k].timestamp <= now + 1e-9:
-            bus.pending.append(msgs[k])
+            bus.append(msgs[k])
             k += 1
         service.tick(now)
         now += tick_s

@@ -25,7 +25,7 @@ import pytest
 import dbc
 from dbc import EcuState, FaultFlag
 from tools.inject import only_own_group
-from tools.procs import Proc, bus_args, socket_ports, unique_group
+from tools.rig.procs import Proc, bus_args, socket_ports, unique_group
 
 ROOT = Path(__file__).resolve().parents[1]
 CORPUS = ROOT.parent / "shared" / "corpus"

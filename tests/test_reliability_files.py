@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 
 import dbc
-from tools.procs import Proc, socket_ports
+from tools.rig.procs import Proc, socket_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 CORPUS = ROOT.parent / "shared" / "corpus"

@@ -5,36 +5,24 @@ gaps, malformed datagrams.  The bus-level versions of these faults are in test_r
 from __future__ import annotations
 
 import json
-from collections import deque
-
 import can
 import pytest
 
 import dbc
 from dbc import FaultFlag
+from tools.rig.replay_bus import ReplayBus
 
 CYCLE_MS, TICK_MS = 10.0, 20.0
 
 
 # ---- starts that give no result, in-process on the frames' clock ------------------------------
 
-class _ReplayBus:
-    def __init__(self):
-        self.queue, self.sent = deque(), []
-
-    def recv(self, timeout=None):
-        return self.queue.popleft() if self.queue else None
-
-    def send(self, msg, timeout=None):
-        self.sent.append(msg)
-
-
 def replay(frames, tick_s=0.02, tail_s=0.2):
     """The ECU service over frames on their own clock: (events, sent frames, service)."""
     from ecu.pipeline import EcuPipeline
     from ecu.service import EcuService
 
-    bus, events = _ReplayBus(), []
+    bus, events = ReplayBus(), []
     svc = EcuService(bus, EcuPipeline(), emit=events.append)
     t = None
     for msg in frames:
@@ -42,7 +30,7 @@ def replay(frames, tick_s=0.02, tail_s=0.2):
         while msg.timestamp > t:
             svc.tick(t)
             t += tick_s
-        bus.queue.append(msg)
+        bus.append(msg)
     for _ in range(int(tail_s / tick_s) + 1):
         svc.tick(t)
         t += tick_s
@@ -141,7 +129,7 @@ def test_malformed_datagrams_are_counted_not_fatal():
     from ecu.pipeline import EcuPipeline
     from ecu.service import EcuService
 
-    class Junk(_ReplayBus):
+    class Junk(ReplayBus):
         def __init__(self):
             super().__init__()
             self.bad = 3

@@ -2,9 +2,9 @@
 
 The path of the users' Linux rig, for real: kernel SocketCAN (``-i socketcan -c vcan0``), the
 can-utils ``candump -L`` / ``canplayer`` and the ``cantools decode`` CLI.  One run (module
-fixture ``vcan``) is done by ``python -m tools.vcan_check``; the tests check its results here:
+fixture ``vcan``) is done by ``python -m tools.rig.vcan_check``; the tests check its results here:
 
-* native (this kernel has SocketCAN; vcan0 is used or brought up with tools/vcan_setup.sh):
+* native (this kernel has SocketCAN; vcan0 is used or brought up with tools/rig/vcan_setup.sh):
   phase ``live`` = candump + ECU + plant as processes, one start; phase ``replay`` =
   candump + ECU + ``canplayer -I plant.log vcan0=<iface in the log>`` of a log that the plant
   recorded here (``python -m plant --log``, simulated timestamps).
@@ -75,7 +75,7 @@ def vcan(request, tmp_path_factory):
     plant_log = base / "plant.log"
     _record_plant_log(plant_log)
     phases = "live,replay" if mode == "native" else "replay"
-    cmd = [sys.executable, "-m", "tools.vcan_check", "--setup", "--out", str(out), "--channel", CHANNEL,
+    cmd = [sys.executable, "-m", "tools.rig.vcan_check", "--setup", "--out", str(out), "--channel", CHANNEL,
            "--phases", phases, "--replay", str(plant_log), "--plant-args", " ".join(PLANT_ARGS)]
     t0 = time.monotonic()
     if mode == "vm":

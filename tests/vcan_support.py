@@ -27,7 +27,7 @@ from tools.logio.readers import iter_can_messages, read_frames  # noqa: E402
 
 CHANNEL = os.environ.get("VCAN_CHANNEL", "vcan0")
 VM_TOOL = Path(os.environ.get("VCANVM_TOOL", ROOT.parent / "shared" / "tools" / "run-in-vcan-vm"))
-SETUP = ROOT / "tools" / "vcan_setup.sh"
+SETUP = ROOT / "tools" / "rig" / "vcan_setup.sh"
 REQUIRED = os.environ.get("VCAN_REQUIRED") == "1"
 PLANT_ARGS = ["--starts", "1", "--idle", "0.3", "--initial-rest", "0.2"]   # seed 0: deterministic
 PLANT_IDS = {"EngineData": 0x100, "IsgData": 0x101, "PlantTruth": 0x1F0}
@@ -85,7 +85,7 @@ def _native_problem() -> str | None:
     if not _iface_up(CHANNEL):
         r = subprocess.run(["bash", str(SETUP), CHANNEL], capture_output=True, text=True)
         if r.returncode or not _iface_up(CHANNEL):
-            return f"{CHANNEL} is not up and tools/vcan_setup.sh failed: {r.stderr.strip()}"
+            return f"{CHANNEL} is not up and tools/rig/vcan_setup.sh failed: {r.stderr.strip()}"
     return _can_utils_problem()
 
 

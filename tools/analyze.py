@@ -36,14 +36,15 @@ import dataclasses
 import json
 import math
 import sys
-from collections import Counter, deque
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
 from dbc.errors import UsageError
-from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
 from tools.logio.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
+from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
+from tools.rig.replay_bus import ReplayBus
 
 TIMEOUT_CYCLES = 3.0
 
@@ -51,16 +52,6 @@ TIMEOUT_CYCLES = 3.0
 def _period(ts) -> float | None:
     d = np.diff(np.unique(ts))
     return round(float(np.median(d)), 6) if d.size else None
-
-
-class _ReplayBus(deque):
-    """The bus of an EcuService replaying a log: recv() hands out the frames of the tick."""
-
-    def recv(self, timeout=None):
-        return self.popleft() if self else None
-
-    def send(self, msg, timeout=None):
-        pass
 
 
 def _messages(chunk):
@@ -120,7 +111,7 @@ class Analyzer:
     # ---- our DBC: ecu.service itself, ticking on the log's clock --------------------
     def _service(self, chunks, progress) -> None:
         from ecu.service import EcuService
-        bus = _ReplayBus()
+        bus = ReplayBus(record=False)        # recv() hands out the frames of the tick
         svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
         t0, k, idle = None, 0, 0
         tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it

@@ -1,8 +1,8 @@
 """In-process ECU figures for tools.bench: tick cost per input cycle, post-start analysis, CWT.
 
-The ECU service runs exactly as ``python -m ecu`` does, tick by tick, on a fake bus that
-hands it the plant's pre-encoded frames (plant.simulate + its CAN encoder) of each 20 ms
-of simulated time; per tick the thread's CPU time (``time.thread_time``) and the wall time
+The ECU service runs exactly as ``python -m ecu`` does, tick by tick, on the in-process bus
+(tools.rig.replay_bus) that hands it the plant's pre-encoded frames (plant.simulate + its CAN
+encoder) of each 20 ms of simulated time; per tick the thread's CPU time (``time.thread_time``) and the wall time
 are taken.  The post-start analyses of those runs are captured (ecu.pipeline.analyse wrapped)
 and timed again on their real windows.
 """
@@ -11,6 +11,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
+
+from tools.rig.replay_bus import ReplayBus
 
 
 def pct(values, q: float):
@@ -26,29 +28,6 @@ def stats_ms(seconds) -> dict:
 
 def _ms(v):
     return None if v is None else round(1e3 * v, 4)
-
-
-class FakeBus:
-    """The python-can calls EcuService makes: recv(timeout=0) from a queue, send() counted."""
-
-    def __init__(self):
-        self.queue, self.sent, self.channel_info = [], 0, "fake"
-        self._next = 0
-
-    def feed(self, messages) -> None:
-        self.queue, self._next = messages, 0
-
-    def recv(self, timeout=None):
-        if self._next >= len(self.queue):
-            return None
-        self._next += 1
-        return self.queue[self._next - 1]
-
-    def send(self, msg, timeout=None) -> None:
-        self.sent += 1
-
-    def shutdown(self) -> None:
-        pass
 
 
 def plant_messages(cycle_s: float, starts: int, filler_per_cycle: int = 0):
@@ -84,7 +63,7 @@ def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None):
             return analyse(window, model, config)
         ecu.pipeline.analyse = wrapped
     try:
-        bus = FakeBus()
+        bus = ReplayBus(record=False)
         service = EcuService(bus, EcuPipeline(cycle_s=cycle_s), tick_s=tick_s, emit=lambda e: None)
         service.decoder.cycle_s = cycle_s        # as a DBC with this GenMsgCycleTime would say
         times = np.array([m.timestamp for m in messages])
@@ -134,7 +113,7 @@ def filler_capacity(n: int = 20000) -> dict:
               for _ in range(n)]
     from ecu.pipeline import EcuPipeline
     from ecu.service import EcuService
-    bus = FakeBus()
+    bus = ReplayBus(record=False)
     service = EcuService(bus, EcuPipeline(cycle_s=0.01), emit=lambda e: None)
     best = float("inf")
     for _ in range(3):
@@ -244,7 +223,7 @@ def model_switch_cost() -> dict:
     import subprocess
     import sys
 
-    from tools.procs import ROOT
+    from tools.rig.procs import ROOT
 
     out = {}
     for label, threads in (("default_blas_threads", None), ("openblas_1_thread", "1")):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.procs import Proc, bus_args, unique_group
+from tools.rig.procs import Proc, bus_args, unique_group
 
 
 def multicast_allowed() -> bool:

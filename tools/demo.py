@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from tools.procs import ROOT, BusCollector, Proc, bus_args, unique_group
+from tools.rig.procs import ROOT, BusCollector, Proc, bus_args, unique_group
 
 
 def _describe(plant_params: str | None) -> dict:

@@ -1,5 +1,5 @@
 #!/bin/bash
-# tools/vcan_setup.sh [IFACE] - bring up a virtual SocketCAN interface (default vcan0).
+# tools/rig/vcan_setup.sh [IFACE] - bring up a virtual SocketCAN interface (default vcan0).
 #
 # Idempotent: an existing interface is only set up (again); nothing is deleted. Needs root
 # (or CAP_NET_ADMIN) and a kernel with the vcan module. Then, in three terminals:

@@ -1,7 +1,7 @@
-"""python -m tools.vcan_check — one run on a real SocketCAN vcan: candump + ECU + plant traffic.
+"""python -m tools.rig.vcan_check — one run on a real SocketCAN vcan: candump + ECU + plant traffic.
 
 Runs where the kernel has SocketCAN and ``vcan0`` is up (a Linux rig, or inside
-``run-in-vcan-vm``; tests/test_vcan.py drives it; ``--setup`` first runs tools/vcan_setup.sh).
+``run-in-vcan-vm``; tests/test_vcan.py drives it; ``--setup`` first runs tools/rig/vcan_setup.sh).
 Each phase:
 
 1. ``candump -L <channel>`` captures everything to ``<phase>.capture.log`` (and a plain
@@ -32,11 +32,11 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from tools.procs import Proc, bus_args  # noqa: E402
+from tools.rig.procs import Proc, bus_args  # noqa: E402
 
 _IFACE_RX = re.compile(rb"^\(\d+\.\d+\)\s+(\S+)\s")
 
@@ -151,10 +151,10 @@ def run_phase(phase: str, args, work: Path) -> dict:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.vcan_check", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m tools.rig.vcan_check", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", required=True, type=Path, help="directory for captures and results")
     p.add_argument("--channel", default="vcan0")
-    p.add_argument("--setup", action="store_true", help="first bring the channel up (tools/vcan_setup.sh)")
+    p.add_argument("--setup", action="store_true", help="first bring the channel up (tools/rig/vcan_setup.sh)")
     p.add_argument("--phases", default="replay", help="comma-separated: replay, live (in this order)")
     p.add_argument("--replay", help="plant log (candump format) for the replay phase")
     p.add_argument("--plant-args", default="--starts 1 --idle 0.3 --initial-rest 0.2",
@@ -173,7 +173,7 @@ def main(argv=None) -> int:
         p.error("--replay LOG is needed for the replay phase")
     args.out.mkdir(parents=True, exist_ok=True)
     if args.setup:                    # idempotent: uses an existing interface
-        r = subprocess.run(["bash", str(ROOT / "tools" / "vcan_setup.sh"), args.channel],
+        r = subprocess.run(["bash", str(ROOT / "tools" / "rig" / "vcan_setup.sh"), args.channel],
                            capture_output=True, text=True)
         if r.returncode:
             print(r.stderr.strip(), file=sys.stderr)
