@@ -1,8 +1,8 @@
 """Bus-level figures for tools.bench: real processes on udp_multicast (inside a private netns).
 
-    python -m tools.bench_bus listen --channel G --seconds S --out FILE.npz
-    python -m tools.bench_bus gen --channel G --rate R --seconds S
-    python -m tools.bench_bus count --channel G --seconds S
+    python -m tools.bench.bus listen --channel G --seconds S --out FILE.npz
+    python -m tools.bench.bus gen --channel G --rate R --seconds S
+    python -m tools.bench.bus count --channel G --seconds S
 
 ``listen`` is the independent listener: kernel receive timestamps (SO_TIMESTAMPNS, wall
 clock) and IDs of every frame.  ``gen`` sends the plant's frames at their 10 ms cycle (E2E
@@ -56,7 +56,7 @@ def generate(channel: str, rate: float, seconds: float, go: str | None = None) -
 
     import can
 
-    from tools.bench_ecu import plant_messages
+    from tools.bench.ecu import plant_messages
 
     plant = plant_messages(0.01, max(1, int(seconds / 3.5) + 1))
     filler_rate = max(0.0, rate - 300.0)
@@ -112,7 +112,7 @@ def count(channel: str, seconds: float) -> None:
 def timing(t: np.ndarray, ids: np.ndarray) -> dict:
     """Per cyclic message: period and jitter (|period - nominal|) p50/p99/max in ms, and the
     drift of the schedule (see _drift), in ppm and extrapolated to 10 minutes."""
-    from tools.bench_ecu import pct
+    from tools.bench.ecu import pct
 
     out = {}
     for can_id, nominal in NOMINAL_S.items():
@@ -158,7 +158,7 @@ def _drift(t: np.ndarray, phase: np.ndarray, bins: int = 12):
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.bench_bus")
+    p = argparse.ArgumentParser(prog="python -m tools.bench.bus")
     p.add_argument("what", choices=("listen", "gen", "count"))
     p.add_argument("--channel", required=True)
     p.add_argument("--seconds", type=float, default=10.0)

@@ -2,7 +2,7 @@
 
 Every tool runs as its own subprocess; ``os.wait4`` gives that child's CPU time and peak RSS.
 
-    python -m tools.bench_offline analyze LOG     # the in-process pipeline over a log (JSON)
+    python -m tools.bench.offline analyze LOG     # the in-process pipeline over a log (JSON)
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
 
 
@@ -59,7 +59,7 @@ def _rate(frames, res):
 
 def decode_comparison(tmp: Path, n_frames: int, dbc_path: str, cantools_frames: int | None = None) -> dict:
     """tools.decode vs the per-frame LogReader + decode_message + csv script vs cantools decode."""
-    from tools import bench_logs
+    from tools.bench import logs as bench_logs
 
     tmp.mkdir(parents=True, exist_ok=True)
     log = tmp / "bench.log"
@@ -72,7 +72,7 @@ def decode_comparison(tmp: Path, n_frames: int, dbc_path: str, cantools_frames: 
                                                      "--out", str(tmp / "fast"), "-q"], stderr=err))
     err.close()
     out["tools_decode"]["stats"] = (tmp / "decode.err").read_text().strip().splitlines()[-1:]
-    out["logreader_script"] = _rate(n_frames, run_child([PY, "-m", "tools.bench_baseline", str(log), dbc_path,
+    out["logreader_script"] = _rate(n_frames, run_child([PY, "-m", "tools.bench.baseline", str(log), dbc_path,
                                                          str(tmp / "slow")]))
     names = sorted(p.name for p in (tmp / "slow").glob("*.csv"))
     same = names == sorted(p.name for p in (tmp / "fast").glob("*.csv")) and bool(names) and all(
@@ -91,7 +91,7 @@ def decode_comparison(tmp: Path, n_frames: int, dbc_path: str, cantools_frames: 
     out["speedup_wall"] = round(slow["wall_s"] / fast["wall_s"], 2)
     out["speedup_cpu"] = round(slow["cpu_s"] / fast["cpu_s"], 2)
     out["fixed_costs"] = fixed_costs(tmp, dbc_path)
-    out["breakdown"] = json.loads(subprocess.run([PY, "-m", "tools.bench_offline", "breakdown", str(log), dbc_path,
+    out["breakdown"] = json.loads(subprocess.run([PY, "-m", "tools.bench.offline", "breakdown", str(log), dbc_path,
                                                   str(tmp / "bd")], cwd=ROOT, capture_output=True, text=True,
                                                  env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout or "{}")
     return out
@@ -168,8 +168,8 @@ def offline_analysis(tmp: Path, starts: int) -> dict:
     if res is None:
         res_file = tmp / "analyze.json"
         with open(res_file, "w") as f:
-            res = run_child([PY, "-m", "tools.bench_offline", "analyze", str(log)], stdout=f)
-        out["tool"] = "in-process pipeline (tools.bench_offline analyze; tools.analyze not present)"
+            res = run_child([PY, "-m", "tools.bench.offline", "analyze", str(log)], stdout=f)
+        out["tool"] = "in-process pipeline (tools.bench.offline analyze; tools.analyze not present)"
         res.update(json.loads(res_file.read_text() or "{}"))
     out["analysis"] = res
     out["s_per_start"] = round(res["wall_s"] / starts, 4)

@@ -34,11 +34,11 @@ def _first_after(t: np.ndarray, ids: np.ndarray, can_id: int, t_spawn: float):
 
 def timing_run(seconds: float) -> dict:
     """Listener, ECU and plant for ``seconds``: output timing of both, start-up, ECU memory."""
-    from tools.bench_bus import timing
+    from tools.bench.bus import timing
 
     group = unique_group()
     tmp = Path(tempfile.mkdtemp(prefix="bench_bus_"))
-    listen = Proc("listener", ["tools.bench_bus", "listen", "--channel", group, "--seconds",
+    listen = Proc("listener", ["tools.bench.bus", "listen", "--channel", group, "--seconds",
                                str(seconds + 8), "--out", str(tmp / "frames.npz")])
     procs = [listen]
     try:
@@ -81,12 +81,12 @@ def timing_run(seconds: float) -> dict:
 
 
 class _Generator:
-    """tools.bench_bus gen, prepared first; go() starts the sending."""
+    """tools.bench.bus gen, prepared first; go() starts the sending."""
 
     def __init__(self, group: str, rate: float, seconds: float):
         self.go_file = Path(tempfile.mkdtemp(prefix="bench_go_")) / "go"
         self.seconds = seconds
-        self.proc = Proc("gen", ["tools.bench_bus", "gen", "--channel", group, "--rate", str(rate),
+        self.proc = Proc("gen", ["tools.bench.bus", "gen", "--channel", group, "--rate", str(rate),
                                  "--seconds", str(seconds), "--go", str(self.go_file)])
         self.proc.wait_for("ready", 60)
 
@@ -129,7 +129,7 @@ def udp_receive(rate: float, seconds: float) -> dict:
     """A bare python-can receiver: does udp_multicast itself deliver every frame?"""
     group = unique_group()
     gen = _Generator(group, rate, seconds)
-    counter = Proc("count", ["tools.bench_bus", "count", "--channel", group, "--seconds", str(seconds + 30)])
+    counter = Proc("count", ["tools.bench.bus", "count", "--channel", group, "--seconds", str(seconds + 30)])
     try:
         counter.wait_for("ready", 30)
         sent = gen.run()

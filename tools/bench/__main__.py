@@ -50,12 +50,12 @@ def _config(args) -> dict:
 
 # --------------------------------------------------------------------------- sections
 def run_plant(cfg, tmp):
-    from tools.bench_ecu import plant_speed
+    from tools.bench.ecu import plant_speed
     return plant_speed(cfg["plant_starts"])
 
 
 def run_ecu(cfg, tmp):
-    from tools import bench_ecu
+    from tools.bench import ecu as bench_ecu
     captured = []
     out = {"ticks": bench_ecu.tick_costs(starts=cfg["tick_starts"], capture=captured)}
     out["analysis"] = bench_ecu.analysis_times(captured, cfg["analysis_repeat"])
@@ -66,23 +66,23 @@ def run_ecu(cfg, tmp):
 
 
 def run_bus(cfg, tmp):
-    from tools.bench_live import timing_run
+    from tools.bench.live import timing_run
     return timing_run(cfg["bus_seconds"])
 
 
 def run_load(cfg, tmp):
-    from tools.bench_live import load_run
+    from tools.bench.live import load_run
     return load_run(cfg["load_rates"], cfg["load_seconds"], cfg["udp_rates"])
 
 
 def run_decode(cfg, tmp):
     import dbc
-    from tools.bench_offline import decode_comparison
+    from tools.bench.offline import decode_comparison
     return decode_comparison(tmp / "decode", cfg["frames"], str(dbc.DBC_PATH), cfg["cantools_frames"])
 
 
 def run_analysis(cfg, tmp):
-    from tools.bench_offline import offline_analysis
+    from tools.bench.offline import offline_analysis
     return offline_analysis(tmp / "analysis", cfg["analysis_starts"])
 
 
@@ -272,7 +272,7 @@ def _meta(args, cfg) -> dict:
 
 
 def _bus_ok() -> bool:
-    from tools.bench_live import multicast_allowed
+    from tools.bench.live import multicast_allowed
     return multicast_allowed()
 
 

@@ -1,6 +1,6 @@
 """The script a python-can + cantools user writes instead of tools.decode (bench reference).
 
-    python -m tools.bench_baseline LOG DBC OUTDIR
+    python -m tools.bench.baseline LOG DBC OUTDIR
 
 Per frame: ``can.LogReader`` → ``db.decode_message(..., decode_choices=False)`` → one
 ``csv.writer`` per message (``timestamp,<signals>``), the same files tools.decode writes.
