@@ -22,7 +22,7 @@ linear special case T = Keq·θ (`chain="linear"`).  Why the ECU needs it: from 
 first takes up the lash, which shifts θ_shf by up to 2·θg = 0.035 rad, i.e. 55 N·m at
 Keq = 1575; the disturbance f acts on the engine side only and cannot absorb it (measured on
 the default start at 100 Hz: damper-torque RMSE 18.8 N·m with the linear chain, see
-tools/paper.py for the current figure with the piecewise chain).
+tools/paper/ for the current figure with the piecewise chain).
 """
 from __future__ import annotations
 

@@ -13,8 +13,8 @@ import pytest
 
 from plant.params import PlantParams
 from plant.simulate import Disturbances
-from tools import experiments as ex
-from tools.paper import NOISE
+from tools.paper import experiments as ex
+from tools.paper.experiments import NOISE
 
 PARAMS = PlantParams()
 

@@ -11,7 +11,7 @@ from ecu.analysis import AnalysisConfig, _ice_from_peak, learn
 from ecu.learning import LearningResult, _lstsq, fit_engine_side, interval_kernel_mean, row_operator
 from plant.model import reduce_to_2dof
 from plant.params import PlantParams
-from tools import experiments as ex
+from tools.paper import experiments as ex
 
 PARAMS = ("keq", "inertia_isg", "inertia_ice")
 

@@ -1,8 +1,8 @@
-"""The accuracy report's verdicts and its account of each miss (tools.paper_report), on
+"""The accuracy report's verdicts and its account of each miss (tools.paper.report), on
 synthetic sweep results: pure functions, no simulation."""
 from __future__ import annotations
 
-from tools.paper_report import SUMMARY, breakdown, gaps, summary_rows
+from tools.paper.report import SUMMARY, breakdown, gaps, summary_rows
 
 
 def _rows(errors_by_mode: dict, key: str) -> list[dict]:

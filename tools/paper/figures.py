@@ -19,7 +19,7 @@ def make_figures(out: Path, params, default) -> dict:
     plt = _plt()
     from ecu import cwt
     from plant.simulate import simulate
-    from tools import experiments as ex
+    from tools.paper import experiments as ex
 
     figs = {}
     # Fig. 5 analogue: the start-up response

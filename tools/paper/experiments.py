@@ -15,15 +15,16 @@ import numpy as np
 from ecu import cwt
 from ecu.analysis import AnalysisConfig
 from ecu.eskf import EskfTuning
-from ecu.sample import Sample
 from ecu.model import DrivetrainModel
 from ecu.pipeline import EcuPipeline, StartReport
+from ecu.sample import Sample
 from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import PlantParams
 from plant.simulate import Disturbances, simulate
 
 RAD_S_PER_RPM = 2 * math.pi / 60
 RES_SPEED_RPM, RES_TORQUE_NM = 0.125, 0.05      # DBC resolutions
+NOISE = Disturbances(speed_noise_rpm=0.5, isg_disturbance_nm=2.0)   # our Fig. 11 analogue (edge jitter)
 
 
 def observer_model(params: PlantParams, chain: str = "piecewise") -> DrivetrainModel:

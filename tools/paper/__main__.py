@@ -22,9 +22,9 @@ from ecu.analysis import AnalysisConfig
 from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import PlantParams
 from plant.simulate import Disturbances
-from tools import experiments as ex
+from tools.paper import experiments as ex
+from tools.paper.experiments import NOISE
 
-NOISE = Disturbances(speed_noise_rpm=0.5, isg_disturbance_nm=2.0)   # our Fig. 11 analogue (edge jitter)
 PARAMS = ("keq", "inertia_isg", "gear_ratio", "inertia_ice")
 
 
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
         "consistent": consistent_plants(params, seeds, args.workers),
     }
     default["vpo"], default["rate"] = vpo_and_rate_sweeps(params)
-    from tools.paper_report import render, summary_rows
+    from tools.paper.report import render, summary_rows
 
     figures = {} if args.no_figures else _figures(out, params, default)
     text = render(params, dts, seeds, results, default, figures, time.perf_counter() - t0)
@@ -176,7 +176,7 @@ def main(argv=None) -> int:
 
 def _figures(out: Path, params, default) -> dict:
     try:
-        from tools.paper_figures import make_figures
+        from tools.paper.figures import make_figures
     except ImportError:
         return {}
     try:
