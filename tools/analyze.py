@@ -94,7 +94,7 @@ class Analyzer:
         truth = self.roles.get("damper_torque_true")
         ts, vals = cols[truth.message.name] if truth else (None, {})
         for report in self.pipe.reports[first:]:
-            window = self.pipe.windows[report.start_id]
+            window = report.window
             true = aligned_truth(window, ts, vals[truth.name]) if truth else None
             t = truth_of(window, true, self.pipe.analysis_config) if truth else None
             self.starts.append((report, source, t, true))

@@ -1,8 +1,8 @@
 """Per-start views of tools.analyze: the windows, the table, the truth comparison, the figures.
 
-A start window is the array of rows EcuPipeline records (kept by ``Recorder``): columns
-t, dt, ω_ICE, ω_ISG (rad/s), T_ISG, T̂_damper (N·m), fired, filled, valid, T̂_spring (N·m).
-matplotlib is imported only here, lazily, with the Agg backend.
+A start window is the ``ecu.analysis.Window`` that EcuPipeline analysed, carried by its
+``StartReport.window``: t, ω_ICE, ω_ISG (rad/s), T_ISG, T̂_damper, T̂_spring (N·m), filled, …
+at the uniform interval ``ts``.  matplotlib is imported only here, lazily, with the Agg backend.
 """
 from __future__ import annotations
 
@@ -19,11 +19,11 @@ RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
 class Recorder(EcuPipeline):
-    """EcuPipeline that also keeps each analysed start window and what the inputs did."""
+    """EcuPipeline that also keeps what the inputs did (for tools.analyze's "why no start")."""
 
     def __post_init__(self):
         super().__post_init__()
-        self.windows, self.samples, self.armed, self.rpm, self.torque = {}, 0, False, [math.inf, -math.inf], 0.0
+        self.samples, self.armed, self.rpm, self.torque = 0, False, [math.inf, -math.inf], 0.0
 
     def feed(self, sample):
         events = super().feed(sample)
@@ -33,12 +33,6 @@ class Recorder(EcuPipeline):
         self.torque = max(self.torque, abs(sample.isg_torque))
         self.armed |= self.detector.phase != "unarmed"
         return events
-
-    def _finish(self, rows, t_end, cycle):
-        # rows: (t, dt, ω_ICE, ω_ISG, T_ISG, T̂_damper, fired, filled, valid, T̂_spring)
-        report = super()._finish(rows, t_end, cycle)
-        self.windows[report.start_id] = np.array(rows, dtype=float)
-        return report
 
 
 def _num(v):
@@ -51,12 +45,12 @@ def _resonance(x, fs, config):
                               detrend=config.detrend)
 
 
-def aligned_truth(rows, ts, values):
-    """True torque at each window row: the latest finite value stamped at or before the row
-    (NaN where there is none within 3 cycles)."""
+def aligned_truth(window, ts, values):
+    """True torque at each window sample: the latest finite value stamped at or before the
+    sample (NaN where there is none within 3 cycles)."""
     good = np.isfinite(values)
     ts, values = ts[good], values[good]
-    t, cycle = rows[:, 0], rows[0, 1]
+    t, cycle = window.t, window.ts
     idx = np.searchsorted(ts, t, "right") - 1
     j = np.clip(idx, 0, max(ts.size - 1, 0))
     if not ts.size:
@@ -65,17 +59,17 @@ def aligned_truth(rows, ts, values):
     return np.where(ok, values[j], np.nan)
 
 
-def truth_of(rows, true, config) -> dict | None:
-    """Damper-torque RMSE of the estimate against the aligned truth over the window (rows not
+def truth_of(window, true, config) -> dict | None:
+    """Damper-torque RMSE of the estimate against the aligned truth over the window (samples not
     interpolated), and the true torque's resonance with the ECU's CWT settings."""
-    use = np.isfinite(true) & (rows[:, 7] == 0)
+    use = np.isfinite(true) & ~np.asarray(window.filled, bool)
     if not use.any():
         return None
-    err = rows[use, 5] - true[use]
+    err = window.damper_torque[use] - true[use]
     out = {"damper_torque_rmse_nm": float(np.sqrt(np.mean(err ** 2))),
            "peak_damper_torque_nm": float(np.max(np.abs(true[use]))), "samples": int(use.sum())}
     if np.isfinite(true).all():
-        res = _resonance(true, 1.0 / rows[0, 1], config)
+        res = _resonance(true, 1.0 / window.ts, config)
         out.update(resonance_frequency_hz=_num(res.frequency_hz), resonance_amplitude_nm=_num(res.amplitude),
                    band_hz=[_num(res.band_hz[0]), _num(res.band_hz[1])], resonance_reason=res.reason)
     return out
@@ -100,31 +94,33 @@ def plot_starts(path: str, starts, pipeline) -> list[Path]:
     out = []
     for report, source, _, true in starts:
         p = plot_path(path, report.start_id, len(starts) > 1)
-        plot_start(p, report, pipeline.windows[report.start_id], pipeline.analysis_config, true, source)
+        plot_start(p, report, pipeline.analysis_config, true, source)
         out.append(p)
     return out
 
 
-def plot_start(path, report, rows, config, true=None, title=""):
+def plot_start(path, report, config, true=None, title=""):
+    """The figure of one start, from its ``report.window``."""
     import matplotlib.pyplot as plt
-    t = rows[:, 0] - rows[0, 0]
-    fs = 1.0 / rows[0, 1]
+    w = report.window
+    t = w.t - w.t[0]
+    fs = 1.0 / w.ts
     res = report.analysis.resonance
     fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(10, 9), sharex=True,
                                         gridspec_kw={"height_ratios": [1, 1, 1.3]})
     fig.suptitle(f"start {report.start_id} at t = {report.t_start:.3f} s  {title}", fontsize=10)
-    ax1.plot(t, rows[:, 2] * RPM_PER_RAD_S, label="engine")
-    ax1.plot(t, rows[:, 3] * RPM_PER_RAD_S, label="ISG")
+    ax1.plot(t, w.engine_speed * RPM_PER_RAD_S, label="engine")
+    ax1.plot(t, w.isg_speed * RPM_PER_RAD_S, label="ISG")
     ax1.set_ylabel("speed (rpm)")
     ax1.legend(loc="upper left", fontsize=8)
-    ax2.plot(t, rows[:, 5], label="damper torque (estimate)")
+    ax2.plot(t, w.damper_torque, label="damper torque (estimate)")
     if true is not None:
         ax2.plot(t, true, "--", label="damper torque (true)")
-    ax2.plot(t, rows[:, 4], ":", color="grey", label="ISG torque")
+    ax2.plot(t, w.isg_torque, ":", color="grey", label="ISG torque")
     ax2.set_ylabel("torque (N·m)")
     ax2.legend(loc="upper left", fontsize=8)
     f_max = min(config.f_max_hz, 0.74 * fs / 2)
-    freqs, mag, coi = cwt.scalogram(rows[:, 9], fs, config.voices_per_octave, config.f_min_hz, f_max,
+    freqs, mag, coi = cwt.scalogram(w.spring_torque, fs, config.voices_per_octave, config.f_min_hz, f_max,
                                     pad="zero", detrend=config.detrend)
     mesh = ax3.pcolormesh(t, freqs, mag, shading="nearest", cmap="viridis")
     fig.colorbar(mesh, cax=ax3.inset_axes([1.01, 0, 0.015, 1]), label="|W| (N·m)")
