@@ -6,11 +6,11 @@
                             [--params PATH] [--no-learn] [--vpo N] [--tick-ms MS] [-q] [--debug]
 
 LOG: a file (.asc .blf .log .trc .csv .db, .mf4 with asammdf, .gz variants), a directory or
-``-`` (candump text on stdin), read with tools.logs.  Each source is one recording: a fresh
+``-`` (candump text on stdin), read with tools.logio.  Each source is one recording: a fresh
 input decoder per source, a start still running at its end is aborted; the estimator (and
 what it learned) carries on into the next source, as the ECU does with its store.
 
-Roles (tools.units): engine_speed, motor_speed, motor_torque (required), fuel_injection,
+Roles (tools.logio.units): engine_speed, motor_speed, motor_torque (required), fuel_injection,
 damper_torque_true (optional, the truth to validate against).  With our DBC (the default, or
 --dbc with the contract messages, and no --map/--unit other than the contract signals) the log
 is replayed into ecu.service.EcuService itself (InputDecoder + EcuPipeline) on the log's clock:
@@ -41,13 +41,15 @@ import dataclasses
 import json
 import math
 import sys
-from collections import Counter, deque
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
+from dbc.errors import UsageError
+from tools.logio.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
 from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
-from tools.units import INPUTS, REQUIRED, Extract, UsageError, parse_pairs, resolve_roles
+from tools.rig.replay_bus import ReplayBus
 
 TIMEOUT_CYCLES = 3.0
 # how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
@@ -60,7 +62,7 @@ def sampling_of(roles: dict, given: dict) -> dict:
     """The sampling kind of each input role: --sampling, else "mean" for our contract's signals
     (dbc/powertrain.dbc: speeds and IsgTorque are means over the cycle), else DEFAULT_SAMPLING."""
     from ecu.resample import KINDS
-    from tools.units import CONTRACT
+    from tools.logio.units import CONTRACT
     out = {}
     for r, kind in DEFAULT_SAMPLING.items():
         role = roles.get(r)
@@ -85,19 +87,9 @@ def _run_length(lost: np.ndarray) -> np.ndarray:
     return count - np.maximum.accumulate(np.where(~lost, count, 0))
 
 
-class _ReplayBus(deque):
-    """The bus of an EcuService replaying a log: recv() hands out the frames of the tick."""
-
-    def recv(self, timeout=None):
-        return self.popleft() if self else None
-
-    def send(self, msg, timeout=None):
-        pass
-
-
 def _messages(chunk):
     import can
-    from tools.logs import KIND_ERROR, KIND_FD, KIND_REMOTE
+    from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
     for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
         if math.isfinite(ts[i]):
@@ -137,7 +129,7 @@ class Analyzer:
         truth = self.roles.get("damper_torque_true")
         ts, vals = cols[truth.message.name] if truth else (None, {})
         for report in self.pipe.reports[first:]:
-            window = self.pipe.windows[report.start_id]
+            window = report.window
             true = aligned_truth(window, ts, vals[truth.name]) if truth else None
             t = truth_of(window, true, self.pipe.analysis_config) if truth else None
             self.starts.append((report, source, t, true))
@@ -154,7 +146,7 @@ class Analyzer:
     # ---- our DBC: ecu.service itself, ticking on the log's clock --------------------
     def _service(self, chunks, progress) -> None:
         from ecu.service import EcuService
-        bus = _ReplayBus()
+        bus = ReplayBus(record=False)        # recv() hands out the frames of the tick
         svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
         t0, k, idle = None, 0, 0
         tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it
@@ -185,7 +177,7 @@ class Analyzer:
         instant unless --sampling says otherwise).  A target interval that a role's frames do not
         cover (a lost frame) is a lost sample of that channel; more than TIMEOUT_CYCLES in a row
         is an input timeout, as in the ECU (a running start is aborted, the estimate restarts)."""
-        from ecu.frames import Sample
+        from ecu.sample import Sample
         from ecu.resample import fit_grid, hold_to_clock, to_clock
         roles, pipe = self.roles, self.pipe
         grids = {}
@@ -199,8 +191,7 @@ class Analyzer:
         ref = grids[clock]
         cycle = round(ref.period, 6)
         self.clock = (clock, cycle)
-        pipe.cycle_s = cycle
-        pipe.eskf.warm(cycle)
+        pipe.set_input_cycle(cycle)
         target = ref.t0 + ref.period * np.arange(ref.seq[0], ref.seq[-1] + 1)
         for name in sorted(set(need) - {clock}):
             if grids[name].period < ref.period / 1.5:
@@ -320,11 +311,8 @@ def load_db(path):
     import dbc
     if path is None:
         return dbc.load()
-    from tools.decode import UsageError as DecodeError, load_database
-    try:
-        return load_database(path)
-    except DecodeError as exc:
-        raise UsageError(str(exc)) from None
+    from tools.decode import load_database
+    return load_database(path)
 
 
 def make_pipeline(args) -> Recorder:
@@ -351,7 +339,8 @@ def _plain(o):
 
 
 def run(args) -> int:
-    from tools.logs import FrameCounts, LogSource, expand_sources
+    from tools.logio.base import FrameCounts
+    from tools.logio.readers import LogSource, expand_sources
     if args.plot:
         require_matplotlib()
     db = load_db(args.dbc)
@@ -400,7 +389,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    from tools.logs import LogError
+    from tools.logio.base import LogError
     from tools.cli import run_main
 
     return run_main(run, parse_args(argv), (LogError, UsageError))

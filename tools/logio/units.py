@@ -3,7 +3,7 @@
 ``resolve_roles(db, maps, units)`` maps the roles (engine_speed, motor_speed, motor_torque;
 optional fuel_injection, damper_torque_true) to DBC signals: the contract signals when the
 DBC has them, overridden by ``--map ROLE=MESSAGE.SIGNAL``; unknown names give the near matches.
-``Extract`` decodes the role signals of log chunks at once (tools.bulkdecode) into SI units.
+``Extract`` decodes the role signals of log chunks at once (tools.logio.bulkdecode) into SI units.
 Unit strings → factors to the estimator's units (rad/s, N·m):
 
 ``factor(kind, unit)`` returns the multiplier that turns a physical value in ``unit`` into
@@ -22,6 +22,8 @@ import re
 from collections import Counter
 
 import numpy as np
+
+from dbc.errors import UsageError
 
 RPM = 2.0 * math.pi / 60.0   # rad/s per rpm (the same constant as ecu.frames)
 
@@ -76,10 +78,6 @@ KIND = {"engine_speed": "speed", "motor_speed": "speed", "motor_torque": "torque
 CONTRACT = {"engine_speed": ("EngineData", "EngineSpeed"), "motor_speed": ("IsgData", "IsgSpeed"),
             "motor_torque": ("IsgData", "IsgTorque"), "fuel_injection": ("EngineData", "FuelInjection"),
             "damper_torque_true": ("PlantTruth", "DamperTorqueTrue")}
-
-
-class UsageError(Exception):
-    """Bad input (exit 2 in tools.analyze) with this message."""
 
 
 @dataclasses.dataclass
@@ -154,7 +152,7 @@ class Extract:
     timestamps and role values in rad/s, N·m or 0/1 (NaN where a multiplexer leaves it out)."""
 
     def __init__(self, db, roles: dict, strict: bool = False):
-        from tools.bulkdecode import MessageDecoder
+        from .bulkdecode import MessageDecoder
         self.strict = strict                     # IDs as InputDecoder: 8-digit candump IDs are extended
         self.msgs = {}
         for r in roles.values():
@@ -164,7 +162,7 @@ class Extract:
         self.seen, self.good, self.stats = Counter(), Counter(), Counter()   # frames per message
 
     def feed(self, chunk) -> None:
-        from tools.logs import KIND_DATA
+        from .base import KIND_DATA
         ids, ext, data = chunk.arbitration_id.astype(np.int64), chunk.is_extended, chunk.kind == KIND_DATA
         self.stats["no_timestamp"] += int((data & ~np.isfinite(chunk.timestamp)).sum())
         data &= np.isfinite(chunk.timestamp)
