@@ -177,6 +177,8 @@ def write_log(path, samples: Iterable[Sample], encoder: FrameEncoder,
         logger = can.Logger(str(path))
     except (OSError, ValueError) as exc:
         raise FrontError(f"cannot open log {path}: {exc}") from exc
+    except (NotImplementedError, ImportError) as exc:     # python-can: a format whose optional package is missing
+        raise FrontError(f"cannot write {path}: {exc}") from exc
     try:
         if on_open is not None:
             on_open()

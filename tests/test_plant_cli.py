@@ -179,6 +179,17 @@ def test_unopenable_bus_and_log():
     assert_usage_error(plant("--log", "/nonexistent/dir/x.log"), "cannot open log")
 
 
+def test_log_format_without_its_package_is_one_error_line(tmp_path):
+    """python-can's MF4 writer needs asammdf (not a dependency): one error line, exit 2."""
+    pytest.importorskip("can.io.mf4")
+    try:
+        import asammdf  # noqa: F401
+        pytest.skip("asammdf is installed: the MF4 writer works")
+    except ImportError:
+        pass
+    assert_usage_error(plant("--log", str(tmp_path / "x.mf4"), "--starts", "1"), "cannot write")
+
+
 # --- a real udp_multicast bus (private network namespace only) -----------------------------
 
 def unique_group():
