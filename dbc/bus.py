@@ -89,6 +89,21 @@ def _enlarge_udp_buffer(bus) -> None:
         pass
 
 
-def bus_description(bus) -> dict:
-    info = {"interface": type(bus).__name__, "channel": getattr(bus, "channel_info", None)}
-    return info
+def bus_description(bus, args=None) -> dict:
+    """{"interface", "channel"} the bus was opened with, as python-can resolved them from the
+    options and its configuration (can.rc, CAN_INTERFACE …); udp_multicast's default group when
+    none was named (its channel_info says "unknown").  Without args: the bus class's own words."""
+    if args is None:
+        return {"interface": type(bus).__name__, "channel": getattr(bus, "channel_info", None)}
+    import can.util
+
+    given = {k: v for k in ("interface", "channel") if (v := getattr(args, k, None))}
+    try:
+        cfg = can.util.load_config(config=given)
+    except Exception:           # a broken can.rc: open_bus has reported it already
+        cfg = given
+    interface = cfg.get("interface") or DEFAULT_INTERFACE
+    channel = cfg.get("channel")
+    if channel is None and interface == "udp_multicast":
+        channel = getattr(type(bus), "DEFAULT_GROUP_IPv6", None)
+    return {"interface": interface, "channel": None if channel is None else str(channel)}

@@ -102,7 +102,7 @@ def run(args) -> int:
     gc.collect()
     gc.freeze()
     try:
-        service.emit({"event": "ready", **bus_description(bus), "tick_ms": args.tick_ms,
+        service.emit({"event": "ready", **bus_description(bus, args), "tick_ms": args.tick_ms,
                       "model": model.as_dict(), "from_store": from_store})
         service.run()
     finally:

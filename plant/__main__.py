@@ -104,22 +104,6 @@ def emit(event: dict) -> None:
     sys.stdout.flush()
 
 
-def bus_identity(args, bus) -> tuple[str, str | None]:
-    """(interface name, channel) the bus was opened with, as python-can resolved them."""
-    import can.util
-
-    given = {k: v for k in ("interface", "channel") if (v := getattr(args, k, None))}
-    try:
-        cfg = can.util.load_config(config=given)
-    except Exception:
-        cfg = given
-    interface = cfg.get("interface") or dbc_bus.DEFAULT_INTERFACE
-    channel = cfg.get("channel")
-    if channel is None and interface == "udp_multicast":
-        channel = getattr(type(bus), "DEFAULT_GROUP_IPv6", None)
-    return interface, None if channel is None else str(channel)
-
-
 def run(args) -> int:
     params = load_params(args.params) if args.params else PlantParams()
     if args.describe:
@@ -142,8 +126,7 @@ def run(args) -> int:
     else:
         bus = dbc_bus.open_bus(args)
         try:
-            interface, channel = bus_identity(args, bus)
-            emit({**ready, "interface": interface, "channel": channel})
+            emit({**ready, **dbc_bus.bus_description(bus, args)})
             stats = can_front.send_realtime(bus, samples, encoder, cycle_s, on_event=emit,
                                             should_stop=lambda: bool(stop))
         finally:

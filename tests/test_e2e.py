@@ -69,5 +69,6 @@ def test_learning_from_20_percent_off(live, tmp_path):
     assert saved["learned"] is not None and len(saved["history"]) == 2
     again = live.ecu("--params", str(params), "--store", str(store))
     ready = again.wait_for("ready", 10)
+    assert (ready["interface"], ready["channel"]) == ("udp_multicast", live.group)   # not "unknown"
     assert ready["from_store"] is True
     assert abs(ready["model"]["gear_ratio"] / nominal.gear_ratio - 1) < 0.005
