@@ -144,13 +144,16 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # stages settle.
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
-    c_known = model.damper_damping if config.known_damper_damping else 0.0
+    c_design = model.damper_damping if config.known_damper_damping else 0.0
     d_known = model.isg_damping if config.known_isg_damping else 0.0
+    # the damper's C on the chain's twist rate, per sample: C·Keq_s/K_s by its stage
+    # (DrivetrainModel.chain_damping); pass 1 takes stage 2 and the nominal Keq
+    c_sample = np.full(len(m_i), model.chain_damping(True) if config.known_damper_damping else 0.0)
 
     def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None):
         """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
         known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
-        u_fit = u + (c_known / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
+        u_fit = u + (c_sample / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
                                               damping=config.fit_damping, sample_weight=chain[0],
                                               sample_torque=chain[1],
@@ -170,8 +173,10 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         k1, k2 = model.damper_stiffness_stage1, model.damper_stiffness_stage2
         rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
         # the stage at each sample instant, from the chain's elastic torque (the load less C·θ̇)
-        elastic = load - sign * c_known * (m_e - m_i / ratio)
+        elastic = load - sign * c_sample * (m_e - m_i / ratio)
         stage2 = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]] > t_b
+        share2, share1 = min(1.0, keq_est / k2), min(1.0, rho * keq_est / k1)
+        c_sample = c_design * np.where(stage2, share2, share1)
         chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
         rows_isg = _rows(unfired & (load > config.loaded_min_nm))
         if previous is not None and np.array_equal(rows_isg, previous[0]) and np.array_equal(stage2, previous[1]):
@@ -223,6 +228,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:
         # the damping the data show beyond the known C
+        c_known = c_design * min(1.0, (alpha * alpha / beta) / model.damper_stiffness_stage2)
         gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
             / (alpha / beta)
         delta = gamma / (alpha / beta) + d_known

@@ -96,6 +96,14 @@ def damped(model: DrivetrainModel, slope: float) -> bool:
     return model.chain == "piecewise" and slope > 0
 
 
+def segment_damping(model: DrivetrainModel, slope: float) -> float:
+    """The damper's viscous damping on the chain's twist in the segment of this slope (N·m·s/rad):
+    C·Keq_s/K_s (DrivetrainModel.chain_damping), 0 where the chain is undamped (`damped`)."""
+    if not damped(model, slope):
+        return 0.0
+    return model.chain_damping(stage2=abs(slope - model.keq) <= 1e-9 * model.keq)
+
+
 def segment_model(model: DrivetrainModel, slope: float, offset: float):
     """Continuous [x; ξ] system of one chain segment: A (6×6), B (6×2, inputs [T_ISG, 1]), G Qc Gᵀ shape."""
     i, ji, je = model.gear_ratio, model.inertia_isg, model.inertia_ice
@@ -103,8 +111,8 @@ def segment_model(model: DrivetrainModel, slope: float, offset: float):
     a[0, 2], a[0, 3] = -slope / je, 1.0 / je
     a[1, 2] = slope / (ji * i)
     a[2, 0], a[2, 1] = 1.0, -1.0 / i
-    c = model.damper_damping if damped(model, slope) else 0.0
-    # T_shf = slope·θ + offset + C·θ̇, θ̇ = ω_ICE − ω_ISG/i; the ISG's drag −δ·ω_ISG
+    c = segment_damping(model, slope)
+    # T_shf = slope·θ + offset + C_s·θ̇, θ̇ = ω_ICE − ω_ISG/i; the ISG's drag −δ·ω_ISG
     a[0, 0], a[0, 1] = -c / je, c / (i * je)
     a[1, 0], a[1, 1] = c / (ji * i), -c / (ji * i * i) - model.isg_damping / ji
     a[4, 0] = a[5, 1] = 1.0                     # ξ̇ = ω (interval integrals)
@@ -365,8 +373,8 @@ class Eskf:
         """T̂_shf = T(θ̂) + C·(ω̂_ICE − ω̂_ISG/i), N·m (eq. 13 with the damper's damping, see `damped`)."""
         theta = self.x[2]
         torque = self.shaft_torque(theta)
-        c = self.model.damper_damping
-        if c and damped(self.model, self._segments[self.segment(theta)][2]):
+        c = segment_damping(self.model, self._segments[self.segment(theta)][2])
+        if c:
             torque += c * (self.x[0] - self.x[1] / self.model.gear_ratio)
         return float(torque)
 

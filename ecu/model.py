@@ -80,6 +80,25 @@ class DrivetrainModel:
         i = self.gear_ratio
         return math.sqrt(self.keq * (1 / self.inertia_ice + 1 / (i * i * self.inertia_isg))) / (2 * math.pi)
 
+    def stage1_keq(self) -> float:
+        """Keq₁ = 1/(1/Keq − 1/K2 + 1/K1): the chain's stiffness with the damper in stage 1."""
+        other = max(1.0 / self.keq - 1.0 / self.damper_stiffness_stage2, 0.0)
+        return 1.0 / (other + 1.0 / self.damper_stiffness_stage1)
+
+    def chain_damping(self, stage2: bool = True) -> float:
+        """The damper's viscous damping seen on the chain's whole twist, N·m·s/rad: C·Keq_s/K_s.
+
+        The damper is one spring of a series chain (crank, damper, shaft, gear, motor shaft): its
+        own twist is the share Keq_s/K_s of the chain's (K_s its stiffness in stage s), and so is
+        its twist rate, so its torque C·θ̇_damper is C·(Keq_s/K_s)·θ̇.  On our plant the damper
+        is nearly all of the chain's compliance (1586/1600: 0.99); on the independent
+        simulator's drivetrains a soft shaft behind it takes most of the twist (0.19-0.6), and
+        C·θ̇ on the whole twist over-stated the damping torque by up to 5×: ideal-data fits,
+        J_ISG +8-20 % on five drivetrains."""
+        if stage2:
+            return self.damper_damping * min(1.0, self.keq / self.damper_stiffness_stage2)
+        return self.damper_damping * min(1.0, self.stage1_keq() / self.damper_stiffness_stage1)
+
     def learned(self) -> dict:
         return {k: getattr(self, k) for k in self.LEARNED}
 

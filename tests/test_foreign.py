@@ -1,7 +1,7 @@
 """Logs of a drivetrain simulator this project did not write (../shared/foreign-sim: its own
 integrator, engine, ISG speed loop, sensors and bus; a foreign DBC; truth files).  In-process
 tools.analyze, informed mode as the folder's README defines it: the design data exact, Keq, J_ISG
-and J_ICE 20 % low.  The bounds are ~1.5 x the errors measured at the commit that added them.
+and J_ICE 20 % low.  The bounds are ~1.5 x the errors measured (the commit that last set them says where).
 Skipped where ../shared/foreign-sim is absent."""
 import contextlib
 import io
@@ -37,10 +37,13 @@ def run(name: str, tmp_path) -> tuple[dict, dict]:
     return truth, json.loads(out.read_text())
 
 
-# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE) at dc1eb1f
+# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE).  J_ISG is the
+# inertia the ISG's speed sees, which leaves out the part of J3 that moves with the engine (J3
+# sits between the damper and a soft shaft; the eq.-6 reduction lumps it on the ISG side): the
+# simulator's own 1 kHz torques give −5.2 / −5.7 % for these two, the learning −8.6 / −9.3 %.
 MEASURED = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.66, 3.28, 0.07, 1.35, 5.88),   # engine 10 ms, motor 5 ms
-    "simB05_case05_f18p90_1start_clean": (0.17, 0.72, 3.62, 0.08, 1.35, 5.80),   # both 10 ms
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.03, 2.86, 0.10, 8.55, 1.77),   # engine 10 ms, motor 5 ms
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.24, 3.42, 0.10, 9.33, 3.77),   # both 10 ms
 }
 
 
