@@ -61,6 +61,12 @@ class AnalysisConfig:
     excitation_order: float | None = None   # search only near this engine order (None: global max)
     main_order: float = 2.0            # the engine's main excitation order (4-cyl, 4-stroke)
     bounds: LearningBounds = field(default_factory=LearningBounds)
+    # the chain's damping beyond the damper's own known part (the shafts' own damping, not design
+    # data) as one twist-rate regressor of the ISG fit (learning.fit_isg_side,
+    # chain_damping_ratio).  The foreign simulator's shafts carry 0.2-0.35 N·m·s/rad on the chain
+    # twist against the damper's own 0.01-0.6; with the known part alone (C·share²) the learned
+    # Keq was 3.83 % off on average (max 14.2), with the rest fitted 3.48 (8.8); 28 starts, informed
+    joint_chain_damping: bool = True
 
 
 @dataclass(frozen=True)
@@ -146,7 +152,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
     c_design = model.damper_damping if config.known_damper_damping else 0.0
     d_known = model.isg_damping if config.known_isg_damping else 0.0
-    # the damper's C on the chain's twist rate, per sample: C·Keq_s/K_s by its stage
+    # the damper's C on the chain's twist rate, per sample: C·(Keq_s/K_s)² by its stage
     # (DrivetrainModel.chain_damping); pass 1 takes stage 2 and the nominal Keq
     c_sample = np.full(len(m_i), model.chain_damping(True) if config.known_damper_damping else 0.0)
 
@@ -157,7 +163,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
                                               damping=config.fit_damping, sample_weight=chain[0],
                                               sample_torque=chain[1],
-                                              lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma)
+                                              lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma,
+                                              chain_damping_ratio=ratio if config.joint_chain_damping else None)
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
             rejected = LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
@@ -175,7 +182,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         # the stage at each sample instant, from the chain's elastic torque (the load less C·θ̇)
         elastic = load - sign * c_sample * (m_e - m_i / ratio)
         stage2 = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]] > t_b
-        share2, share1 = min(1.0, keq_est / k2), min(1.0, rho * keq_est / k1)
+        share2, share1 = min(1.0, keq_est / k2) ** 2, min(1.0, rho * keq_est / k1) ** 2
         c_sample = c_design * np.where(stage2, share2, share1)
         chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
         rows_isg = _rows(unfired & (load > config.loaded_min_nm))
@@ -228,8 +235,9 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     j_isg, alpha, beta, _, gamma, delta = th
     if not config.fit_damping:
         # the damping the data show beyond the known C
-        c_known = c_design * min(1.0, (alpha * alpha / beta) / model.damper_stiffness_stage2)
-        gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
+        c_known = c_design * min(1.0, (alpha * alpha / beta) / model.damper_stiffness_stage2) ** 2
+        joint = th[4] * (alpha / beta) if config.joint_chain_damping else 0.0
+        gamma = (c_known + joint + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
             / (alpha / beta)
         delta = gamma / (alpha / beta) + d_known
     ratio, keq = alpha / beta, alpha * alpha / beta

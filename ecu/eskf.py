@@ -98,7 +98,7 @@ def damped(model: DrivetrainModel, slope: float) -> bool:
 
 def segment_damping(model: DrivetrainModel, slope: float) -> float:
     """The damper's viscous damping on the chain's twist in the segment of this slope (N·m·s/rad):
-    C·Keq_s/K_s (DrivetrainModel.chain_damping), 0 where the chain is undamped (`damped`)."""
+    C·(Keq_s/K_s)² (DrivetrainModel.chain_damping), 0 where the chain is undamped (`damped`)."""
     if not damped(model, slope):
         return 0.0
     return model.chain_damping(stage2=abs(slope - model.keq) <= 1e-9 * model.keq)

@@ -191,7 +191,7 @@ def _isg_rows(ts, m_e, m_i, u, sel, sample_weight=None, sample_torque=None):
 
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
                  sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
-                 lost_sigma=None):
+                 lost_sigma=None, chain_damping_ratio: float | None = None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
@@ -212,6 +212,10 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     cols = [u_bar, angle_e, -angle_i]
     if damping:
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
+    elif chain_damping_ratio is not None:
+        # one regressor, the chain's twist rate θ̇ = m̄_E − m̄_I/i (i from the previous pass): the
+        # chain's damping beyond the known part, (C_x/i)·θ̇ on the ISG side
+        cols += [0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / chain_damping_ratio]
     steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
     rows = row_operator(sel)
     # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank
@@ -258,7 +262,8 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
             if done:
                 break
     j = 1.0 / g[0]
-    gamma, delta = (g[3] * j, g[4] * j) if damping else (0.0, 0.0)
+    gamma, delta = (g[3] * j, g[4] * j) if damping else ((g[3] * j, 0.0) if chain_damping_ratio is not None
+                                                         else (0.0, 0.0))
     theta = np.array([j, g[1] * j, g[2] * j, g[len(cols)] * j, gamma, delta])
     keq = g[1] ** 2 / (g[0] * g[2])
     z = np.zeros(len(g) - 3)

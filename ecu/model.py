@@ -86,18 +86,19 @@ class DrivetrainModel:
         return 1.0 / (other + 1.0 / self.damper_stiffness_stage1)
 
     def chain_damping(self, stage2: bool = True) -> float:
-        """The damper's viscous damping seen on the chain's whole twist, N·m·s/rad: C·Keq_s/K_s.
+        """The damper's viscous damping seen on the chain's whole twist, N·m·s/rad: C·(Keq_s/K_s)².
 
-        The damper is one spring of a series chain (crank, damper, shaft, gear, motor shaft): its
-        own twist is the share Keq_s/K_s of the chain's (K_s its stiffness in stage s), and so is
-        its twist rate, so its torque C·θ̇_damper is C·(Keq_s/K_s)·θ̇.  On our plant the damper
-        is nearly all of the chain's compliance (1586/1600: 0.99); on the independent
-        simulator's drivetrains a soft shaft behind it takes most of the twist (0.19-0.6), and
-        C·θ̇ on the whole twist over-stated the damping torque by up to 5×: ideal-data fits,
-        J_ISG +8-20 % on five drivetrains."""
+        The damper is one Kelvin-Voigt element of a series chain (crank, damper, shaft, gear,
+        motor shaft) that carries one torque T: each element twists T/K_j − C_j·Ṫ/K_j², so to
+        first order in the dampings T = Keq·θ + Keq²·Σ(C_j/K_j²)·θ̇; the damper's term is
+        C·(Keq_s/K_s)², K_s its stiffness in stage s.  On our plant the damper is nearly all of
+        the chain's compliance (1586/1600: 0.98); on the independent simulator's drivetrains a
+        soft shaft behind it takes most of the twist (share 0.09-0.42), and C·θ̇ on the whole
+        twist over-stated this torque 6-100×.  The other elements' dampings are not design
+        data: the learning fits them (AnalysisConfig.joint_chain_damping)."""
         if stage2:
-            return self.damper_damping * min(1.0, self.keq / self.damper_stiffness_stage2)
-        return self.damper_damping * min(1.0, self.stage1_keq() / self.damper_stiffness_stage1)
+            return self.damper_damping * min(1.0, self.keq / self.damper_stiffness_stage2) ** 2
+        return self.damper_damping * min(1.0, self.stage1_keq() / self.damper_stiffness_stage1) ** 2
 
     def learned(self) -> dict:
         return {k: getattr(self, k) for k in self.LEARNED}

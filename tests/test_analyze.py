@@ -305,7 +305,8 @@ def test_foreign_dbc_same_instants(log2, ref2, tmp_path):
     """Both messages at 10 ms, sampled at the same instants, the torque a mean over the cycle
     (--sampling): the same values as our DBC; the differences come from the OEM resolutions
     (0.25 rpm, 0.1 N·m against 0.125 rpm, 0.05 N·m).  Measured: resonance ≤ 0.03 %, f_n ≤ 0.1 %,
-    Keq ≤ 0.3 %, J ≤ 0.8 %, ζ ≤ 2.8 %.  (A 3 ms offset of the motor's *timestamps* alone would be
+    Keq ≤ 0.3 %, J ≤ 0.8 %, ζ ≤ 8.4 % (the chain's damping beyond the damper's is fitted, and the
+    coarser speeds move it: 2.8 % while only the damper's C was known).  (A 3 ms offset of the motor's *timestamps* alone would be
     read as a 3 ms sampling phase: timestamps cannot tell latency from phase; ecu.resample.)"""
     ref = ref2
     dbc_path, log = to_oem(log2, tmp_path)
@@ -315,7 +316,7 @@ def test_foreign_dbc_same_instants(log2, ref2, tmp_path):
     assert res["frames"]["unknown_id"] == 512 and res["frames"]["decoded"] == 1024
     assert len(res["starts"]) == 2
     tol = {"resonance_frequency_hz": 0.005, "resonance_amplitude_nm": 0.02, "natural_frequency_hz": 0.005,
-           "damping_ratio": 0.05, "keq": 0.02, "gear_ratio": 0.001, "inertia_isg": 0.02, "inertia_ice": 0.02}
+           "damping_ratio": 0.12, "keq": 0.02, "gear_ratio": 0.001, "inertia_isg": 0.02, "inertia_ice": 0.02}
     for a, b in zip(res["starts"], ref["starts"]):
         assert a["t_start"] == pytest.approx(b["t_start"], abs=1e-6)
         assert a["params_accepted"]

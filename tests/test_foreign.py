@@ -40,10 +40,10 @@ def run(name: str, tmp_path) -> tuple[dict, dict]:
 # name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE).  J_ISG is the
 # inertia the ISG's speed sees, which leaves out the part of J3 that moves with the engine (J3
 # sits between the damper and a soft shaft; the eq.-6 reduction lumps it on the ISG side): the
-# simulator's own 1 kHz torques give −5.2 / −5.7 % for these two, the learning −8.6 / −9.3 %.
+# simulator's own 1 kHz torques give −5.2 / −5.7 % for these two, the learning −8.6 / −9.5 %.
 MEASURED = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.03, 2.86, 0.10, 8.55, 1.77),   # engine 10 ms, motor 5 ms
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.24, 3.42, 0.10, 9.33, 3.77),   # both 10 ms
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.04, 2.92, 0.10, 8.62, 1.85),   # engine 10 ms, motor 5 ms
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.27, 3.60, 0.10, 9.54, 4.02),   # both 10 ms
 }
 
 
