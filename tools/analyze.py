@@ -307,25 +307,39 @@ def parse_args(argv):
     return p.parse_args(argv)
 
 
-def load_db(path):
+def load_db(db=None):
+    """The database: ours (None), a cantools Database as given, or any file cantools reads."""
     import dbc
-    if path is None:
+    if db is None:
         return dbc.load()
+    if hasattr(db, "messages"):
+        return db
     from tools.decode import load_database
-    return load_database(path)
+    return load_database(str(db))
 
 
-def make_pipeline(args) -> Recorder:
-    from ecu.analysis import AnalysisConfig
-    from ecu.model import DrivetrainModel, ModelError, load_model
+def load_params_model(params=None):
+    """The nominal observer model: None (the default), an ecu.model.DrivetrainModel, a dict of its
+    fields, or a JSON/TOML path (as python -m ecu --params); UsageError when it is not valid."""
+    from ecu.model import DrivetrainModel, ModelError, load_model, model_from_dict
     try:
-        model = load_model(args.params) if args.params else DrivetrainModel()
+        if params is None:
+            return DrivetrainModel()
+        if isinstance(params, DrivetrainModel):
+            return params
+        if isinstance(params, dict):
+            return model_from_dict(params, "params")
+        return load_model(params)
     except ModelError as exc:
         raise UsageError(str(exc)) from None
-    if args.vpo < 1 or not 1.0 <= args.tick_ms <= 1000.0:
+
+
+def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.0) -> Recorder:
+    from ecu.analysis import AnalysisConfig
+    if vpo < 1 or not 1.0 <= tick_ms <= 1000.0:
         raise UsageError("--vpo must be >= 1 and --tick-ms between 1 and 1000")
-    return Recorder(model=model, learn=not args.no_learn,
-                    analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
+    return Recorder(model=model, learn=learn,
+                    analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=vpo))
 
 
 def _plain(o):
@@ -338,52 +352,153 @@ def _plain(o):
     return None if isinstance(o, float) and not math.isfinite(o) else o
 
 
-def run(args) -> int:
+@dataclasses.dataclass(frozen=True)
+class StartResult:
+    """One analysed engine start of a log: the fields of the ``--json`` start entry, plus the
+    ECU's ``report`` (ecu.pipeline.StartReport, with the analysed ``window``) and, when the log
+    carries the truth (damper_torque_true), the true torque at each window sample."""
+
+    start_id: int
+    t_start: float
+    t_end: float
+    resonance_frequency_hz: float | None
+    resonance_amplitude_nm: float | None
+    band_hz: list
+    paper_frequency_hz: float | None
+    paper_band_hz: list
+    natural_frequency_hz: float | None
+    damping_ratio: float | None
+    keq: float | None
+    gear_ratio: float | None
+    inertia_isg: float | None
+    inertia_ice: float | None
+    std_errors: dict
+    params_accepted: bool
+    reasons: list
+    samples: int
+    analysis_ms: float
+    source: str
+    truth: dict | None = None
+    report: object = dataclasses.field(default=None, repr=False, compare=False)
+    true_torque: object = dataclasses.field(default=None, repr=False, compare=False)
+
+    @classmethod
+    def of(cls, report, source: str, truth: dict | None = None, true_torque=None) -> "StartResult":
+        return cls(**report.to_dict(), source=source, truth=truth, report=report, true_torque=true_torque)
+
+    def to_dict(self) -> dict:
+        """Exactly the start entry of ``tools.analyze --json`` (``truth`` only when known)."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+               if f.name not in ("truth", "report", "true_torque")}
+        return _plain({**out, **({"truth": self.truth} if self.truth else {})})
+
+
+@dataclasses.dataclass
+class LogAnalysis:
+    """Everything ``tools.analyze`` finds in its logs (what ``--json`` writes, as objects)."""
+
+    starts: list            # [StartResult]
+    aborted: list           # [{start_id, t, reason, source}]
+    frames: dict            # the frame statistics
+    faults: list
+    inputs: dict            # {mode, cycle_s, roles}
+    warnings: list          # one-line strings
+    why_no_start: str | None    # the reason when there is no complete start
+    config: object = None   # the pipeline's AnalysisConfig (for the figures)
+    no_timestamps: bool = False
+
+    def check_input(self) -> None:
+        """UsageError when the logs cannot be analysed at all (no timestamps)."""
+        if self.no_timestamps:
+            raise UsageError("the log has no timestamps (candump without -t/-L?): cannot analyse")
+
+    def to_dict(self) -> dict:
+        """The ``--json`` document."""
+        return _plain({"starts": [s.to_dict() for s in self.starts], "aborted": self.aborted,
+                       "frames": self.frames, "faults": self.faults, "inputs": self.inputs,
+                       "warnings": self.warnings})
+
+
+def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, learn=True,
+                 vpo=15, tick_ms=20.0, progress=None, stdin=None) -> LogAnalysis:
+    """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
+    ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
+    with the number of frames of each chunk read."""
     from tools.logio.base import FrameCounts
     from tools.logio.readers import LogSource, expand_sources
+    db = load_db(dbc)
+    contract, roles = resolve_roles(db, dict(mapping or {}), dict(units or {}))
+    analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms),
+                        tick_ms / 1000.0, dict(sampling or {}))
+    counts, warnings = FrameCounts().as_dict(), []
+    for src in expand_sources(paths):
+        source = LogSource([src], stdin=stdin)
+        try:
+            analyzer.run("<stdin>" if src == "-" else str(src), source, progress or (lambda n: None))
+        finally:
+            counts = {k: counts[k] + v for k, v in source.counts.as_dict().items()}
+            warnings += source.warnings
+    warnings += analyzer.warnings
+    starts = [StartResult.of(r, src, t, true) for r, src, t, true in analyzer.starts]
+    no_ts = bool(counts["data"]) and analyzer.extract.stats["no_timestamp"] == counts["data"]
+    return LogAnalysis(
+        starts=starts, aborted=analyzer.aborted, frames=analyzer.frame_counts(counts), faults=analyzer.faults,
+        inputs={"mode": "contract" if contract else "mapped", "cycle_s": analyzer.pipe.cycle_s,
+                "roles": {r: role.ref for r, role in roles.items()}},
+        warnings=warnings, why_no_start=None if starts or no_ts else analyzer.why_no_start(counts),
+        config=analyzer.pipe.analysis_config, no_timestamps=no_ts)
+
+
+def analyze(paths, dbc=None, mapping=None, params=None, **options) -> list[StartResult]:
+    """Find the engine starts in CAN logs and run the ECU's estimator on each (as the CLI).
+
+    paths: a log file, directory or ``"-"`` (candump text on stdin), or a list of them; each file
+    is one recording.  dbc: None (ours), a path or a cantools Database.  mapping: {role:
+    "MESSAGE.SIGNAL"} for another DBC (roles: engine_speed, motor_speed, motor_torque,
+    fuel_injection, damper_torque_true).  params: the nominal observer model, a JSON/TOML path,
+    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, sampling={role:
+    "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0.
+
+    Returns one StartResult per complete start (``.to_dict()`` is the --json entry); the log's
+    warnings go to ``warnings.warn``.  Raises dbc.errors.UsageError (bad DBC, mapping, params,
+    a log without timestamps) and tools.logio.base.LogError (unreadable log)."""
+    import warnings as _warnings
+    result = analyze_logs(paths, dbc, mapping, params, **options)
+    for w in result.warnings:
+        _warnings.warn(w, stacklevel=2)
+    result.check_input()
+    return result.starts
+
+
+def run(args) -> int:
     if args.plot:
         require_matplotlib()
-    db = load_db(args.dbc)
-    contract, roles = resolve_roles(db, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
-                                    parse_pairs(args.unit, "--unit", "UNIT"))
-    analyzer = Analyzer(db, roles, contract, make_pipeline(args), args.tick_ms / 1000.0,
-                        parse_pairs(args.sampling, "--sampling", "mean|point"))
-    counts, warnings = FrameCounts().as_dict(), []
     from tqdm import tqdm
     with tqdm(unit=" frames", unit_scale=True, file=sys.stderr, leave=False,
               disable=args.quiet or not sys.stderr.isatty()) as bar:
-        for src in expand_sources(args.logs):
-            source = LogSource([src])
-            try:
-                analyzer.run("<stdin>" if src == "-" else str(src), source, bar.update)
-            finally:
-                counts = {k: counts[k] + v for k, v in source.counts.as_dict().items()}
-                warnings += source.warnings
-    warnings += analyzer.warnings
-    for w in warnings:
+        result = analyze_logs(args.logs, args.dbc, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
+                              args.params, units=parse_pairs(args.unit, "--unit", "UNIT"),
+                              sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
+                              learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms, progress=bar.update)
+    for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
-    if counts["data"] and analyzer.extract.stats["no_timestamp"] == counts["data"]:
-        raise UsageError("the log has no timestamps (candump without -t/-L?): cannot analyse")
-    starts = [{**r.to_dict(), "source": src, **({"truth": t} if t else {})} for r, src, t, _ in analyzer.starts]
-    frames = analyzer.frame_counts(counts)
+    result.check_input()
     if args.json:
-        result = {"starts": starts, "aborted": analyzer.aborted, "frames": frames, "faults": analyzer.faults,
-                  "inputs": {"mode": "contract" if contract else "mapped", "cycle_s": analyzer.pipe.cycle_s,
-                             "roles": {r: role.ref for r, role in roles.items()}}, "warnings": warnings}
         try:
-            Path(args.json).write_text(json.dumps(_plain(result), indent=1, allow_nan=False), encoding="utf-8")
+            Path(args.json).write_text(json.dumps(result.to_dict(), indent=1, allow_nan=False), encoding="utf-8")
         except OSError as exc:
             raise UsageError(f"{args.json}: cannot write: {exc.strerror or exc}") from None
-    if args.plot and starts:
+    if args.plot and result.starts:
         try:
-            for path in plot_starts(args.plot, analyzer.starts, analyzer.pipe):
+            for path in plot_starts(args.plot, result.starts, result.config):
                 print(f"plot: {path}", file=sys.stderr)
         except OSError as exc:
             raise UsageError(f"{args.plot}: cannot write: {exc.strerror or exc}") from None
-    print_table(starts, analyzer.aborted)
-    print("frames: " + " ".join(f"{k}={v}" for k, v in frames.items() if not isinstance(v, dict)), file=sys.stderr)
-    if not starts:
-        print(f"error: no complete engine start: {analyzer.why_no_start(counts)}", file=sys.stderr)
+    print_table([s.to_dict() for s in result.starts], result.aborted)
+    print("frames: " + " ".join(f"{k}={v}" for k, v in result.frames.items() if not isinstance(v, dict)),
+          file=sys.stderr)
+    if not result.starts:
+        print(f"error: no complete engine start: {result.why_no_start}", file=sys.stderr)
         return 1
     return 0
 

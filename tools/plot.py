@@ -89,12 +89,13 @@ def plot_path(path: str, start_id: int, several: bool) -> Path:
     return p.with_name(f"{p.stem}-start{start_id}{p.suffix}") if several else p
 
 
-def plot_starts(path: str, starts, pipeline) -> list[Path]:
-    """One PNG per (report, source, truth, true torque) in ``starts``; returns the paths."""
+def plot_starts(path: str, starts, config) -> list[Path]:
+    """One PNG per tools.analyze.StartResult in ``starts`` (``config``: the pipeline's
+    AnalysisConfig); returns the paths."""
     out = []
-    for report, source, _, true in starts:
-        p = plot_path(path, report.start_id, len(starts) > 1)
-        plot_start(p, report, pipeline.analysis_config, true, source)
+    for s in starts:
+        p = plot_path(path, s.start_id, len(starts) > 1)
+        plot_start(p, s.report, config, s.true_torque, s.source)
         out.append(p)
     return out
 
