@@ -21,15 +21,15 @@ import sys
 import traceback
 
 import can
-import numpy as np
 
 import dbc
 from dbc import bus as dbc_bus
 from dbc.errors import UsageError
 
-from . import can_front, model
+from . import can_front
 from .params import ParamsError, PlantParams, load_params
 from .simulate import DEFAULT_STEP_S, Disturbances, simulate
+from .summary import describe, plain
 
 DEFAULT_CYCLE_MS = 10.0   # DBC GenMsgCycleTime of EngineData / IsgData / PlantTruth
 EXIT_USAGE = 2
@@ -78,25 +78,6 @@ def check_args(args) -> None:
         value = getattr(args, name)
         if value is not None and not value >= 0.0:   # also rejects NaN
             raise UsageError(f"--{name.replace('_', '-')} {value}: must be ≥ 0")
-
-
-def plain(obj):
-    """JSON-ready copy: numpy scalars/arrays → plain floats/lists."""
-    if isinstance(obj, dict):
-        return {str(k): plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [plain(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj)
-    return obj
-
-
-def describe(params: PlantParams) -> dict:
-    return plain({**model.describe(params.drivetrain), "params": params.to_dict()})
 
 
 def emit(event: dict) -> None:

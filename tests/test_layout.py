@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("dbc", "ecu", "plant", "tools")
 # the pure numeric core of the ECU: no I/O edge, no bus
-ECU_CORE = ("ecu.sample", "ecu.resample", "ecu.model", "ecu.eskf", "ecu.cwt", "ecu.kernels", "ecu.lost_samples",
+ECU_CORE = ("ecu", "ecu.arrays", "ecu.sample", "ecu.resample", "ecu.model", "ecu.eskf", "ecu.cwt", "ecu.kernels", "ecu.lost_samples",
             "ecu.learning", "ecu.analysis", "ecu.startup", "ecu.pipeline")
 ECU_EDGES = ("ecu.frames", "ecu.service", "ecu.store", "ecu.__main__", "can")
 # package -> the packages of this repository it must not import
@@ -143,6 +143,21 @@ def test_one_usage_error():
     elsewhere = [f"{m}:{node.lineno} takes UsageError from {imp}" for m in MODULES
                  for imp, name, _, node in _imports(m) if name == "UsageError" and imp != "dbc.errors"]
     assert not elsewhere, "\n".join(elsewhere)
+
+
+PUBLIC = ("dbc", "ecu", "plant", "tools", "tools.logio")     # packages with a public API (README)
+
+
+@pytest.mark.parametrize("pkg", PUBLIC)
+def test_each_public_package_declares_all_and_every_name_resolves(pkg):
+    import importlib
+    import importlib.util
+    module = importlib.import_module(pkg)
+    names = getattr(module, "__all__", None)
+    assert names, f"{pkg}/__init__.py has no __all__"
+    missing = [n for n in names if not hasattr(module, n) and
+               importlib.util.find_spec(f"{pkg}.{n}") is None]
+    assert not missing, f"{pkg}.__all__ names what it does not have: {missing}"
 
 
 def test_the_checks_see_what_they_look_for():

@@ -369,12 +369,65 @@ def _arrow_column(values, present, is_int):
     return pa.array(values, mask=None if present is None else ~present)
 
 
+def _array_column(values, present, is_int):
+    """The decoded values as they are (NaN where a multiplexed signal is not present)."""
+    return values
+
+
+class ArraySink:
+    """Collects the decoded columns per message in memory (decode_arrays)."""
+
+    def __init__(self):
+        self.parts: dict[str, tuple[list, list]] = {}
+
+    def write(self, name: str, header: list[str], columns: list) -> None:
+        self.parts.setdefault(name, (header, []))[1].append(columns)
+
+    def close(self) -> None:
+        pass
+
+    def arrays(self) -> dict:
+        out = {}
+        for name, (header, chunks) in self.parts.items():
+            out[name] = {h: np.concatenate([c[i] for c in chunks]) if len(chunks) > 1 else chunks[0][i]
+                         for i, h in enumerate(header)}
+        return out
+
+
+def decode_arrays(paths, dbc, *, as_dataframes: bool = False, chunk_size: int = 262144, stdin=None) -> dict:
+    """Decode CAN logs with a DBC into numpy arrays, one dict per message.
+
+    paths: a log file, directory or ``"-"`` (candump on stdin), or a list of them (as the CLI);
+    dbc: a path or a cantools Database.  Returns ``{message name: {"timestamp": float64 s,
+    signal: values, ...}}`` for every message with decoded frames, rows in log order; values
+    are identical to cantools' ``decode_message(..., decode_choices=False)`` (the vectorised
+    tools.logio.bulkdecode), ints as int64, NaN where the frame's multiplexer value does not
+    carry the signal.  ``as_dataframes=True``: ``{message name: pandas.DataFrame}`` instead
+    (ImportError with the pip line when pandas is missing).  Raises UsageError (DBC) and
+    LogError (unreadable log)."""
+    if as_dataframes:
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("decode_arrays(as_dataframes=True) needs pandas: pip install pandas "
+                              "(or use the numpy arrays: as_dataframes=False)") from None
+    db = dbc if hasattr(dbc, "messages") else load_database(str(dbc))
+    if chunk_size < 1:
+        raise UsageError("chunk_size must be >= 1")
+    sink = ArraySink()
+    decoder = LogDecoder(db, sink, arrays=True)
+    for chunk in LogSource(paths, chunk_size=chunk_size, stdin=stdin):
+        decoder.feed(chunk)
+    out = sink.arrays()
+    return {name: pd.DataFrame(cols) for name, cols in out.items()} if as_dataframes else out
+
+
 # ------------------------------------------------------------------------ decoding
 class LogDecoder:
     """Matches frames of each chunk to DBC messages and writes the decoded rows."""
 
-    def __init__(self, db, sink, parquet: bool = False):
-        self.sink, self.parquet = sink, parquet
+    def __init__(self, db, sink, parquet: bool = False, arrays: bool = False):
+        self.sink, self.parquet, self.arrays = sink, parquet, arrays
         self.by_key = {(m.frame_id, bool(m.is_extended_frame)): m for m in db.messages}
         self.decoders: dict[str, MessageDecoder] = {}
         self.stats = dict.fromkeys(_STAT_KEYS, 0)
@@ -431,13 +484,13 @@ class LogDecoder:
         if not ok.any():
             return
         header = ["timestamp"] + dec.names
-        fmt = _arrow_column if self.parquet else column_cells
+        fmt = _arrow_column if self.parquet else _array_column if self.arrays else column_cells
         cols = [fmt(chunk.timestamp[rows][ok], None, False)]
         for name in dec.names:
             present = res.present.get(name)
             args = (res[name][ok], None if present is None else present[ok], dec.is_int[name])
             code = res.codes.get(name)
-            cols.append(fmt(*args) if self.parquet or code is None else fmt(*args, code[ok]))
+            cols.append(fmt(*args) if self.parquet or self.arrays or code is None else fmt(*args, code[ok]))
         self.sink.write(msg.name, header, cols)
 
     def nothing_decodable(self) -> str | None:
