@@ -186,3 +186,15 @@ def test_plant_describe_is_the_cli_describe(tmp_path):
     assert plant.describe(path) == d == plant.describe(plant.params_from_dict(stiff))
     with pytest.raises(plant.ParamsError):
         plant.describe({"bogus": {}})
+
+
+def test_the_readme_example_runs(log2, tmp_path, monkeypatch):
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text[text.index("## Python API"):]
+    code = section[section.index("```python") + len("```python"):]
+    code = code[:code.index("```")]
+    (tmp_path / "plant.log").write_bytes(log2.read_bytes())
+    monkeypatch.chdir(tmp_path)
+    with contextlib.redirect_stdout(io.StringIO()) as out:
+        exec(compile(code, "README.md", "exec"), {})
+    assert "Hz" in out.getvalue()
