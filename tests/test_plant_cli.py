@@ -180,14 +180,13 @@ def test_unopenable_bus_and_log():
 
 
 def test_log_format_without_its_package_is_one_error_line(tmp_path):
-    """python-can's MF4 writer needs asammdf (not a dependency): one error line, exit 2."""
+    """python-can's MF4 writer needs asammdf (the [mf4] extra): without it one error line, exit 2;
+    asammdf's import is blocked in the child, so this runs whether or not it is installed."""
     pytest.importorskip("can.io.mf4")
-    try:
-        import asammdf  # noqa: F401
-        pytest.skip("asammdf is installed: the MF4 writer works")
-    except ImportError:
-        pass
-    assert_usage_error(plant("--log", str(tmp_path / "x.mf4"), "--starts", "1"), "cannot write")
+    code = ("import sys; sys.modules['asammdf'] = None; from plant.__main__ import main; "
+            f"sys.exit(main(['--log', {str(tmp_path / 'x.mf4')!r}, '--starts', '1']))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+    assert_usage_error(r, "cannot write")
 
 
 # --- a real udp_multicast bus (private network namespace only) -----------------------------
