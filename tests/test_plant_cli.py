@@ -278,3 +278,17 @@ def test_signal_mid_run_exits_cleanly(signum):
     assert proc.returncode == 0 and err == ""
     done = events(out)[-1]
     assert done["event"] == "done" and 0 < done["frames"] < 3 * 1000 and done["frames"] % 3 == 0
+
+
+def test_the_readme_canplayer_line_names_the_logs_channel(tmp_path):
+    """canplayer -I FILE DEST=SRC replays only the frames whose channel in the log is SRC: the
+    README's SRC must be what the plant writes (issue 16: `vcan0=can0` sent 0 frames)."""
+    import re
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    m = re.search(r"canplayer -I plant\.log (\S+)=([^\s`]+)", readme)
+    assert m, "the README has no canplayer line"
+    log = tmp_path / "plant.log"
+    r = plant("--log", str(log), "--starts", "1", "--idle", "0.2")
+    assert r.returncode == 0, r.stderr
+    channels = {line.split()[1] for line in log.read_text().splitlines()}
+    assert channels == {m.group(2)}, (m.group(0), channels)
