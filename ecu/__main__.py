@@ -17,9 +17,10 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
+    from dbc.cli import prog
 
     p = argparse.ArgumentParser(
-        prog="python -m ecu",
+        prog=prog("ecu"),
         description="Observe engine starts on the CAN bus (EngineData, IsgData), estimate the "
                     "torsional-damper torque every 20 ms tick, and after each start send the "
                     "resonance, natural frequency and learned drivetrain parameters as CAN frames.")

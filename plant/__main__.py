@@ -24,6 +24,7 @@ import can
 
 import dbc
 from dbc import bus as dbc_bus
+from dbc.cli import prog
 from dbc.errors import UsageError
 
 from . import can_front
@@ -41,7 +42,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m plant", description=__doc__.split("\n\n")[1])
+    p = _Parser(prog=prog("plant"), description=__doc__.split("\n\n")[1])
     p.add_argument("--params", metavar="PATH", help="drivetrain/scenario parameters (JSON or TOML)")
     p.add_argument("--starts", type=int, default=3, help="number of engine starts (default %(default)s)")
     p.add_argument("--idle", type=float, default=1.0, metavar="SECONDS",

@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.cli import prog
 from dbc.errors import UsageError
 from tools.logio.units import INPUTS, REQUIRED, Extract, parse_pairs, resolve_roles
 from tools.plot import Recorder, aligned_truth, plot_starts, print_table, require_matplotlib, truth_of
@@ -285,8 +286,8 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def parse_args(argv):
-    p = _Parser(prog="python -m tools.analyze", description=__doc__.split("\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=prog("tools.analyze"), description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="+", metavar="LOG", help="log file, directory or - (candump on stdin)")
     p.add_argument("--dbc", metavar="PATH", help="database (.dbc .kcd .arxml .sym; default: ours)")
     p.add_argument("--map", action="append", metavar="ROLE=MESSAGE.SIGNAL",
@@ -304,7 +305,11 @@ def parse_args(argv):
     p.add_argument("--tick-ms", type=float, default=20.0, help="ECU tick replayed with our DBC (default 20)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv):
+    return build_parser().parse_args(argv)
 
 
 def load_db(db=None):

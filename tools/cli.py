@@ -21,3 +21,4 @@ def run_main(run, args, expected: tuple) -> int:
             raise
         print(f"error: unexpected {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
+

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dbc.cli import prog
 from dbc.errors import UsageError
 from tools.logio.base import KIND_DATA, LogError
 from tools.logio.bulkdecode import MessageDecoder
@@ -519,8 +520,8 @@ class _Parser(argparse.ArgumentParser):
         sys.exit(2)
 
 
-def _parse_args(argv):
-    p = _Parser(prog="python -m tools.decode", description=__doc__.split("\n")[0])
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog=prog("tools.decode"), description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="+", metavar="LOG", help="log file, directory or - (stdin)")
     p.add_argument("--dbc", required=True, metavar="PATH", help="database (.dbc .kcd .arxml .sym)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")
@@ -529,7 +530,7 @@ def _parse_args(argv):
                    help="frames decoded per batch (memory bound; default %(default)s)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
-    return p.parse_args(argv)
+    return p
 
 
 def run(args) -> int:
@@ -579,7 +580,7 @@ def run(args) -> int:
 def main(argv=None) -> int:
     from tools.cli import run_main
 
-    return run_main(run, _parse_args(argv), (LogError, UsageError))
+    return run_main(run, build_parser().parse_args(argv), (LogError, UsageError))
 
 
 if __name__ == "__main__":

@@ -123,8 +123,14 @@ def print_table(start: dict) -> None:
               f"({100 * truth['damper_torque_rmse_nm'] / peak:.2f} % of the {peak:.0f} N·m peak)")
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.demo", description=__doc__.splitlines()[0])
+# python-can interfaces whose bus lives inside one process: the plant and the ECU, two processes,
+# would each have a bus of their own (python-can's virtual bus: "only within one process")
+IN_PROCESS_INTERFACES = ("virtual",)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from dbc.cli import prog
+    p = argparse.ArgumentParser(prog=prog("tools.demo"), description=__doc__.splitlines()[0])
     p.add_argument("--starts", type=int, default=3)
     p.add_argument("--idle", type=float, default=0.8, help="idle time after each start (s)")
     p.add_argument("--seed", type=int, default=0)
@@ -133,10 +139,19 @@ def main(argv=None) -> int:
     p.add_argument("-i", "--interface", default="udp_multicast")
     p.add_argument("-c", "--channel", help="default: a fresh private udp_multicast group")
     p.add_argument("--json", metavar="PATH", help="write the results (tools.analyze schema + truth)")
-    p.add_argument("--timeout", type=float, default=60.0)
-    args = p.parse_args(argv)
+    p.add_argument("--timeout", type=float, default=60.0, help="seconds to wait for the starts (default 60)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
     if args.starts < 1:
         print("error: --starts must be ≥ 1", file=sys.stderr)
+        return 2
+    if args.interface in IN_PROCESS_INTERFACES:
+        print(f"error: -i {args.interface}: python-can's {args.interface} bus does not cross processes, and the "
+              f"demo runs the plant and the ECU as two processes; use udp_multicast (the default) or "
+              f"-i socketcan -c vcan0", file=sys.stderr)
         return 2
     channel = args.channel or unique_group()
     try:
@@ -191,7 +206,12 @@ def main(argv=None) -> int:
         s = stopped[-1]
         print(f"\nECU: {s['ticks']} ticks, {s['overruns']} overruns, tick p99 {s['tick_ms_p99']:.2f} ms, "
               f"frames accepted {frames.get('accepted')}, rejected {frames.get('rejected_total')}")
-    return 0 if len(reports) == args.starts else 1
+    if len(reports) < args.starts:
+        why = (f"the ECU accepted {frames.get('accepted', 0)} input frames" if stopped else "the ECU did not stop")
+        print(f"error: the ECU reported {len(reports)} of {args.starts} start(s) within --timeout "
+              f"{args.timeout:g} s ({why})", file=sys.stderr)
+        return 1
+    return 0
 
 
 if __name__ == "__main__":
