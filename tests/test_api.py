@@ -198,3 +198,21 @@ def test_the_readme_example_runs(log2, tmp_path, monkeypatch):
     with contextlib.redirect_stdout(io.StringIO()) as out:
         exec(compile(code, "README.md", "exec"), {})
     assert "Hz" in out.getvalue()
+
+
+def test_the_table_has_a_source_column_with_several_logs(log2, tmp_path):
+    other = tmp_path / "other.log"
+    other.write_bytes(log2.read_bytes())
+
+    def table(*paths):
+        with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.redirect_stderr(io.StringIO()):
+            assert analyze_main([*map(str, paths), "-q"]) == 0
+        return [line.split() for line in out.getvalue().splitlines()]
+
+    one = table(log2)
+    assert one[0][:2] == ["start", "t_start"] and len(one) == 3
+    two = table(log2, other)
+    assert two[0][:3] == ["start", "source", "t_start"]
+    assert [(r[0], r[1]) for r in two[1:]] == [("1", "two.log"), ("2", "two.log"), ("3", "other.log"),
+                                               ("4", "other.log")]
+    assert all(len(r) == len(one[1]) + 1 for r in two[1:])

@@ -151,7 +151,10 @@ def _fmt(v, spec=".3f"):
 
 
 def print_table(starts, aborted, out=None) -> None:
+    """The starts as a table (a ``source`` column, the log's file name, when they come from
+    several logs: start ids run on across the logs, as the ECU's do), then the aborted starts."""
     out = out or sys.stdout
+    several = len({d.get("source") for d in starts}) > 1
     head = ("start", "t_start", "t_end", "res Hz", "amp N·m", "band Hz", "f_n Hz", "zeta", "Keq",
             "i", "J_ISG", "J_ICE", "params")
     rows = []
@@ -162,9 +165,14 @@ def print_table(starts, aborted, out=None) -> None:
                      _fmt(d["natural_frequency_hz"]), _fmt(d["damping_ratio"], ".4f"), _fmt(d["keq"], ".1f"),
                      _fmt(d["gear_ratio"], ".4f"), _fmt(d["inertia_isg"], ".5f"), _fmt(d["inertia_ice"], ".5f"),
                      "accepted" if d["params_accepted"] else "rejected: " + "; ".join(d["reasons"])))
+    left = {0, len(head) - 1}
+    if several:
+        head = head[:1] + ("source",) + head[1:]
+        rows = [r[:1] + (Path(str(d.get("source"))).name,) + r[1:] for r, d in zip(rows, starts)]
+        left = {0, 1, len(head) - 1}
     widths = [max(len(r[i]) for r in rows + [head]) for i in range(len(head))]
     for r in [head] + rows if rows else []:
-        cells = (c.ljust(w) if i in (0, 12) else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+        cells = (c.ljust(w) if i in left else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
         print("  ".join(cells).rstrip(), file=out)
     for a in aborted:
         print(f"start {a['start_id']} aborted at t = {a['t']:.3f} s ({a['source']}): {a['reason']}", file=out)
