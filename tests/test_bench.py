@@ -38,3 +38,22 @@ def test_quick_bench_emits_json(tmp_path):
     else:
         assert "skipped" in res["bus"] and "skipped" in res["load"]
     assert all({"target", "figure", "met"} <= set(t) for t in res["targets"])
+
+
+def test_a_quick_run_does_not_judge_what_its_size_cannot():
+    """--quick decodes 20,000 frames (fixed costs dominate: 1.03x where 2,000,000 give 12x) and
+    runs one start: those targets are n/a (quick run), the figure kept; other modes judge them."""
+    from tools.bench.targets import target_status, targets
+    results = {"decode": {"speedup_cpu": 1.03, "frames": 20_000},
+               "ecu": {"ticks": {"10ms": {"cpu_ms": {"p99": 1.5}}}, "analysis": {"p50": 30.0}}}
+    by = lambda rows: {t["target"].split(" ")[0] + t["target"][-12:]: t for t in rows}
+    quick = by(targets({**results, "meta": {"mode": "quick"}}, {}))
+    full = by(targets({**results, "meta": {"mode": "default"}}, {}))
+    decode = next(k for k in quick if k.startswith("tools.decode"))
+    tick = next(k for k in quick if k.startswith("ECU") and "10ms" in k)
+    analysis = next(k for k in quick if k.startswith("post-start"))
+    for key in (decode, tick):
+        assert quick[key]["met"] is None and target_status(quick[key]) == "n/a (quick run)"
+        assert quick[key]["figure"] == full[key]["figure"] and target_status(full[key]) == "NOT MET"
+    assert target_status(quick[analysis]) == "NOT MET"           # a small run judges this one
+    assert all(target_status(t) == "not measured" for t in quick.values() if t["figure"] is None)

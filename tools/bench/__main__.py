@@ -31,6 +31,8 @@ import time
 import traceback
 from pathlib import Path
 
+from tools.bench.targets import get, target_status, targets
+
 SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
@@ -87,64 +89,6 @@ def run_analysis(cfg, tmp):
 
 
 NEEDS_BUS = {"bus", "load"}
-
-
-# ----------------------------------------------------------------------------- targets
-def _get(d, *keys):
-    for k in keys:
-        if not isinstance(d, dict) or k not in d:
-            return None
-        d = d[k]
-    return d
-
-
-def targets(r: dict, cfg: dict) -> list[dict]:
-    """[{target, figure, met}] for every budget of the issue (met None: not measured)."""
-    out = []
-
-    def add(name, figure, ok, note=""):
-        out.append({"target": name, "figure": figure, "met": None if figure is None else bool(ok),
-                    **({"note": note} if note else {})})
-
-    for cyc, lim in (("10ms", 1.0), ("1ms", 2.0)):
-        v = _get(r, "ecu", "ticks", cyc, "cpu_ms", "p99")
-        add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input", v, v is not None and v <= lim)
-    v = _get(r, "ecu", "analysis", "p50")
-    add("post-start analysis <= 20 ms (median of repeats; max in the table)", v, v is not None and v <= 20)
-    v = _get(r, "bus", "ecu_rss_mb")
-    add("ECU RSS <= 150 MB (VmHWM of the live process)", v, v is not None and v <= 150)
-    for name in ("EcuTorqueEstimate", "EcuStatus"):
-        v = _get(r, "bus", "timing", name, "jitter_ms", "p99")
-        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0)
-        d = _get(r, "bus", "timing", name, "drift_ms_per_10min")
-        e = _get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
-        secs = _get(r, "bus", "seconds")
-        long_run = bool(secs and secs >= 600)      # a shorter run cannot bound 10 minutes' drift
-        add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d if long_run else None,
-            d is not None and e is not None and abs(d) < 1.0 and e < 1.0,
-            f"+-{e} ms at 2 sigma" if long_run and e is not None else
-            f"needs --long ({secs:g} s run: {d:+.2f} +-{e} ms/10 min extrapolated)" if secs and d is not None else "")
-    # the frame count: every schedule slot has its frame, or the ECU says it skipped that tick
-    # (an overrun it could not catch up with: the OS kept it off the CPU for over a tick)
-    missing = _get(r, "bus", "timing", "EcuTorqueEstimate", "missing")
-    skipped = _get(r, "bus", "ecu_stopped", "skipped_ticks")
-    add("EcuTorqueEstimate frames = elapsed ticks - skipped ticks, within one frame", missing,
-        missing is not None and skipped is not None and abs(missing - skipped) <= 1,
-        f"{missing} missing, ECU skipped {skipped} ticks")
-    v = _get(r, "load", "ecu_max_ok_rate")
-    add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750)
-    sp = _get(r, "decode", "speedup_cpu")
-    n = _get(r, "decode", "frames")
-    add("tools.decode >= 10x the per-frame LogReader script (CPU time)", sp, sp is not None and sp >= 10,
-        "" if n is None or n >= 2_000_000 else f"on {n:,} frames, not 2,000,000")
-    same = _get(r, "decode", "identical_csv", "same")
-    add("identical CSV values", same, same)
-    full, quarter = _get(r, "decode", "tools_decode", "max_rss_mb"), _get(r, "decode", "tools_decode_quarter_log", "max_rss_mb")
-    add("decode memory bounded (peak RSS full log <= 1.25 x quarter log + 10 MB)",
-        full, full is not None and quarter is not None and full <= 1.25 * quarter + 10)
-    v = _get(r, "plant", "x_realtime")
-    add("plant >= 50x faster than real time", v, v is not None and v >= 50)
-    return out
 
 
 # ------------------------------------------------------------------------------ table
@@ -253,7 +197,7 @@ def table(r: dict, cfg: dict) -> str:
         row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
             f"{p['run_wall_s']} s; set-up {p['setup_s']} s)")
     for t in r.get("targets", []):
-        status = {True: "MET", False: "NOT MET", None: "not measured"}[t["met"]]
+        status = target_status(t)
         row("target", t["target"], f"{status}: {_f(t['figure'])}" + (f" ({t['note']})" if t.get("note") else ""))
     w1 = max(len(s) for s, _, _ in rows) if rows else 5
     w2 = max(len(m) for _, m, _ in rows) if rows else 5

@@ -1,0 +1,72 @@
+"""The budgets tools.bench judges its figures against (targets), apart from the runs so that
+the judgement can be tested on made-up results."""
+from __future__ import annotations
+
+
+def get(d, *keys):
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
+def targets(r: dict, cfg: dict) -> list[dict]:
+    """[{target, figure, met}] for every budget of the issue (met None: not measured; with
+    "na": the run was too small to judge it, the figure is kept)."""
+    out = []
+    quick = get(r, "meta", "mode") == "quick"
+
+    def add(name, figure, ok, note="", small_run_judges=True):
+        na = quick and not small_run_judges and figure is not None
+        out.append({"target": name, "figure": figure, "met": None if figure is None or na else bool(ok),
+                    **({"note": note} if note else {}), **({"na": "quick run"} if na else {})})
+
+    for cyc, lim in (("10ms", 1.0), ("1ms", 2.0)):
+        v = get(r, "ecu", "ticks", cyc, "cpu_ms", "p99")
+        # quick: one start, a few hundred ticks: the p99 is one of the worst few ticks
+        add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input", v, v is not None and v <= lim,
+            small_run_judges=False)
+    v = get(r, "ecu", "analysis", "p50")
+    add("post-start analysis <= 20 ms (median of repeats; max in the table)", v, v is not None and v <= 20)
+    v = get(r, "bus", "ecu_rss_mb")
+    add("ECU RSS <= 150 MB (VmHWM of the live process)", v, v is not None and v <= 150)
+    for name in ("EcuTorqueEstimate", "EcuStatus"):
+        v = get(r, "bus", "timing", name, "jitter_ms", "p99")
+        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0)
+        d = get(r, "bus", "timing", name, "drift_ms_per_10min")
+        e = get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
+        secs = get(r, "bus", "seconds")
+        long_run = bool(secs and secs >= 600)      # a shorter run cannot bound 10 minutes' drift
+        add(f"{name} no drift over 10 min (|drift| < 1 ms / 10 min, 2 sigma < 1 ms)", d if long_run else None,
+            d is not None and e is not None and abs(d) < 1.0 and e < 1.0,
+            f"+-{e} ms at 2 sigma" if long_run and e is not None else
+            f"needs --long ({secs:g} s run: {d:+.2f} +-{e} ms/10 min extrapolated)" if secs and d is not None else "")
+    # the frame count: every schedule slot has its frame, or the ECU says it skipped that tick
+    # (an overrun it could not catch up with: the OS kept it off the CPU for over a tick)
+    missing = get(r, "bus", "timing", "EcuTorqueEstimate", "missing")
+    skipped = get(r, "bus", "ecu_stopped", "skipped_ticks")
+    add("EcuTorqueEstimate frames = elapsed ticks - skipped ticks, within one frame", missing,
+        missing is not None and skipped is not None and abs(missing - skipped) <= 1,
+        f"{missing} missing, ECU skipped {skipped} ticks")
+    v = get(r, "load", "ecu_max_ok_rate")
+    add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750)
+    sp = get(r, "decode", "speedup_cpu")
+    n = get(r, "decode", "frames")
+    add("tools.decode >= 10x the per-frame LogReader script (CPU time)", sp, sp is not None and sp >= 10,
+        "" if n is None or n >= 2_000_000 else f"on {n:,} frames, not 2,000,000",
+        small_run_judges=False)     # quick: 20,000 frames, the fixed costs (imports) dominate
+    same = get(r, "decode", "identical_csv", "same")
+    add("identical CSV values", same, same)
+    full, quarter = get(r, "decode", "tools_decode", "max_rss_mb"), get(r, "decode", "tools_decode_quarter_log", "max_rss_mb")
+    add("decode memory bounded (peak RSS full log <= 1.25 x quarter log + 10 MB)",
+        full, full is not None and quarter is not None and full <= 1.25 * quarter + 10,
+        small_run_judges=False)     # quick: a few MB of frames next to the interpreter's RSS
+    v = get(r, "plant", "x_realtime")
+    add("plant >= 50x faster than real time", v, v is not None and v >= 50)
+    return out
+
+
+def target_status(t: dict) -> str:
+    """MET, NOT MET, not measured, or n/a (quick run): the table's word for one target."""
+    return f"n/a ({t['na']})" if t.get("na") else {True: "MET", False: "NOT MET", None: "not measured"}[t["met"]]
