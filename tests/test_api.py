@@ -216,3 +216,50 @@ def test_the_table_has_a_source_column_with_several_logs(log2, tmp_path):
     assert [(r[0], r[1]) for r in two[1:]] == [("1", "two.log"), ("2", "two.log"), ("3", "other.log"),
                                                ("4", "other.log")]
     assert all(len(r) == len(one[1]) + 1 for r in two[1:])
+
+
+def test_the_figure_says_when_where_and_what_was_learned(log2):
+    import dataclasses
+    from tools.plot import figure_title, params_text
+    report = analyze(log2)[0].report
+    title = figure_title(report, str(log2))
+    assert title.startswith("start 1 · two.log · t = 0.200 s in the log")
+    epoch = dataclasses.replace(report, t_start=1797611247.329, t_end=1797611248.5)
+    assert "2026-12-18T16:27:27.329 UTC" in figure_title(epoch, "x.log") and "1797611247" not in figure_title(epoch)
+    text = params_text(report)
+    for key in ("f_n 14.5", "ζ 0.05", "Keq 158", "i 2.100", "J_ISG 0.08", "J_ICE 0.3", "accepted"):
+        assert key in text, (key, text)
+    a = report.analysis
+    rejected = dataclasses.replace(report, analysis=dataclasses.replace(
+        a, learning=dataclasses.replace(a.learning, accepted=False), reasons=("too few loaded samples (12 < 40)",)))
+    assert "learned parameters rejected: too few loaded samples (12 < 40)" in params_text(rejected)
+
+
+def test_the_plot_keeps_its_legends_off_the_curves(log2, tmp_path):
+    """Legends sit right of the axes (they covered the ISG torque); the learned parameters are in
+    a text box above the axes."""
+    pytest.importorskip("matplotlib")
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tools.plot import plot_start
+    s = analyze(log2)[0]
+    shown = {}
+    real_close = plt.close
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(plt, "close", lambda fig: shown.setdefault("fig", fig))
+    try:
+        plot_start(tmp_path / "f.png", s.report, ecu.AnalysisConfig(),
+                   s.true_torque, s.source)
+    finally:
+        monkey.undo()
+    fig = shown["fig"]
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes[:3]:
+        legend = ax.get_legend()
+        if legend is not None:
+            assert legend.get_window_extent(renderer).x0 >= ax.get_window_extent(renderer).x1 - 1
+    assert any("Keq" in t.get_text() for t in fig.texts)
+    real_close(fig)
+    assert (tmp_path / "f.png").stat().st_size > 10_000

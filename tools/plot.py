@@ -100,6 +100,37 @@ def plot_starts(path: str, starts, config) -> list[Path]:
     return out
 
 
+def figure_title(report, source: str = "") -> str:
+    """'start N · SOURCE · when': the start's time as UTC when the log's timestamps are epoch
+    seconds (candump -L, python-can's loggers on a live bus), else as seconds of the log."""
+    t = report.t_start
+    if t > 1e8:            # after 1973: an epoch, not seconds since the recording began
+        import datetime
+        when = datetime.datetime.fromtimestamp(t, datetime.timezone.utc).isoformat(timespec="milliseconds")
+        when = when.replace("+00:00", " UTC")
+    else:
+        when = f"t = {t:.3f} s in the log"
+    dur = report.t_end - report.t_start
+    return " · ".join(x for x in (f"start {report.start_id}", Path(source).name if source else "", when,
+                                  f"window {dur:.2f} s") if x)
+
+
+def params_text(report) -> str:
+    """The start's results as two lines: f_n, ζ, the learned parameters and their verdict."""
+    a, lr = report.analysis, report.analysis.learning
+    line1 = (f"f_n {_fmt(a.natural_frequency_hz)} Hz   ζ {_fmt(a.damping_ratio, '.4f')}   "
+             f"Keq {_fmt(lr.keq, '.1f')} N·m/rad   i {_fmt(lr.gear_ratio, '.4f')}   "
+             f"J_ISG {_fmt(lr.inertia_isg, '.5f')}   J_ICE {_fmt(lr.inertia_ice, '.5f')} kg·m²")
+    reasons = "; ".join(a.reasons)
+    if lr.accepted:
+        verdict = "learned parameters accepted" + (f" · notes: {reasons}" if reasons else "")
+    else:
+        verdict = "learned parameters rejected: " + (reasons or "(no reason given)")
+    import textwrap
+    line2 = textwrap.shorten(verdict, 150, placeholder=" …")
+    return line1 + "\n" + line2
+
+
 def plot_start(path, report, config, true=None, title=""):
     """The figure of one start, from its ``report.window``."""
     import matplotlib.pyplot as plt
@@ -107,19 +138,22 @@ def plot_start(path, report, config, true=None, title=""):
     t = w.t - w.t[0]
     fs = 1.0 / w.ts
     res = report.analysis.resonance
-    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(10, 9), sharex=True,
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(12, 9.5), sharex=True,
                                         gridspec_kw={"height_ratios": [1, 1, 1.3]})
-    fig.suptitle(f"start {report.start_id} at t = {report.t_start:.3f} s  {title}", fontsize=10)
+    fig.suptitle(figure_title(report, title), fontsize=10, y=0.995)
+    fig.text(0.5, 0.955, params_text(report), ha="center", va="top", fontsize=8.5, family="monospace",
+             bbox={"boxstyle": "round", "fc": "white", "ec": "grey"})
+    outside = {"loc": "upper left", "bbox_to_anchor": (1.01, 1.0), "fontsize": 8, "borderaxespad": 0}
     ax1.plot(t, w.engine_speed * RPM_PER_RAD_S, label="engine")
     ax1.plot(t, w.isg_speed * RPM_PER_RAD_S, label="ISG")
     ax1.set_ylabel("speed (rpm)")
-    ax1.legend(loc="upper left", fontsize=8)
+    ax1.legend(**outside)
     ax2.plot(t, w.damper_torque, label="damper torque (estimate)")
     if true is not None:
         ax2.plot(t, true, "--", label="damper torque (true)")
     ax2.plot(t, w.isg_torque, ":", color="grey", label="ISG torque")
     ax2.set_ylabel("torque (N·m)")
-    ax2.legend(loc="upper left", fontsize=8)
+    ax2.legend(**outside)
     f_max = min(config.f_max_hz, 0.74 * fs / 2)
     freqs, mag, coi = cwt.scalogram(w.spring_torque, fs, config.voices_per_octave, config.f_min_hz, f_max,
                                     pad="zero", detrend=config.detrend)
@@ -140,8 +174,8 @@ def plot_start(path, report, config, true=None, title=""):
     ax3.minorticks_off()
     ax3.set_ylabel("frequency (Hz)")
     ax3.set_xlabel("time in the start window (s)")
-    ax3.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
+    ax3.legend(**{**outside, "bbox_to_anchor": (1.09, 1.0)})      # right of the colour bar
+    fig.tight_layout(rect=(0, 0, 1, 0.925))
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
