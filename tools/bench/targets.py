@@ -33,7 +33,8 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     add("ECU RSS <= 150 MB (VmHWM of the live process)", v, v is not None and v <= 150)
     for name in ("EcuTorqueEstimate", "EcuStatus"):
         v = get(r, "bus", "timing", name, "jitter_ms", "p99")
-        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0)
+        # quick: a 3 s run, ~150 periods: the p99 is one of the worst two
+        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0, small_run_judges=False)
         d = get(r, "bus", "timing", name, "drift_ms_per_10min")
         e = get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
         secs = get(r, "bus", "seconds")
@@ -50,7 +51,9 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         missing is not None and skipped is not None and abs(missing - skipped) <= 1,
         f"{missing} missing, ECU skipped {skipped} ticks")
     v = get(r, "load", "ecu_max_ok_rate")
-    add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750)
+    # quick: 1 s per rate, the sender's achieved rate falls short of the 8,750 asked (8,716 seen)
+    add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750,
+        small_run_judges=False)
     sp = get(r, "decode", "speedup_cpu")
     n = get(r, "decode", "frames")
     add("tools.decode >= 10x the per-frame LogReader script (CPU time)", sp, sp is not None and sp >= 10,
