@@ -180,14 +180,13 @@ def test_unopenable_bus_and_log():
 
 
 def test_log_format_without_its_package_is_one_error_line(tmp_path):
-    """python-can's MF4 writer needs asammdf (not a dependency): one error line, exit 2."""
+    """python-can's MF4 writer needs asammdf (the [mf4] extra): without it one error line, exit 2;
+    asammdf's import is blocked in the child, so this runs whether or not it is installed."""
     pytest.importorskip("can.io.mf4")
-    try:
-        import asammdf  # noqa: F401
-        pytest.skip("asammdf is installed: the MF4 writer works")
-    except ImportError:
-        pass
-    assert_usage_error(plant("--log", str(tmp_path / "x.mf4"), "--starts", "1"), "cannot write")
+    code = ("import sys; sys.modules['asammdf'] = None; from plant.__main__ import main; "
+            f"sys.exit(main(['--log', {str(tmp_path / 'x.mf4')!r}, '--starts', '1']))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=60)
+    assert_usage_error(r, "cannot write")
 
 
 # --- a real udp_multicast bus (private network namespace only) -----------------------------
@@ -279,3 +278,17 @@ def test_signal_mid_run_exits_cleanly(signum):
     assert proc.returncode == 0 and err == ""
     done = events(out)[-1]
     assert done["event"] == "done" and 0 < done["frames"] < 3 * 1000 and done["frames"] % 3 == 0
+
+
+def test_the_readme_canplayer_line_names_the_logs_channel(tmp_path):
+    """canplayer -I FILE DEST=SRC replays only the frames whose channel in the log is SRC: the
+    README's SRC must be what the plant writes (issue 16: `vcan0=can0` sent 0 frames)."""
+    import re
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    m = re.search(r"canplayer -I plant\.log (\S+)=([^\s`]+)", readme)
+    assert m, "the README has no canplayer line"
+    log = tmp_path / "plant.log"
+    r = plant("--log", str(log), "--starts", "1", "--idle", "0.2")
+    assert r.returncode == 0, r.stderr
+    channels = {line.split()[1] for line in log.read_text().splitlines()}
+    assert channels == {m.group(2)}, (m.group(0), channels)
