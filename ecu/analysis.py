@@ -13,7 +13,7 @@ import numpy as np
 
 from . import cwt
 from .learning import (LearningBounds, LearningResult, fit_chain_damping, fit_engine_side, fit_isg_side,
-                       two_dof_mode)
+                       shift_means, two_dof_mode)
 from .model import DrivetrainModel
 
 
@@ -67,6 +67,10 @@ class AnalysisConfig:
     # twist against the damper's own 0.01-0.6; with the known part alone (C·share²) the learned
     # Keq was 3.83 % off on average (max 14.2), with the rest fitted 3.48 (8.8); 28 starts, informed
     joint_chain_damping: bool = True
+    # s: the largest timing error between the engine and the ISG speeds that the learning looks
+    # for (0: the two are sampled at the same instants, as our contract's frames are)
+    max_timing_s: float = 0.0
+    timing_prior_s: float = 0.0       # σ of the timestamps' timing, s (the senders' latency spread)
 
 
 @dataclass(frozen=True)
@@ -156,7 +160,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # (DrivetrainModel.chain_damping); pass 1 takes stage 2 and the nominal Keq
     c_sample = np.full(len(m_i), model.chain_damping(True) if config.known_damper_damping else 0.0)
 
-    def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None):
+    def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None, stats=None):
         """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
         known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
         u_fit = u + (c_sample / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
@@ -164,7 +168,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
                                               damping=config.fit_damping, sample_weight=chain[0],
                                               sample_torque=chain[1],
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma,
-                                              chain_damping_ratio=ratio if config.joint_chain_damping else None)
+                                              chain_damping_ratio=ratio if config.joint_chain_damping else None,
+                                              stats=stats)
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
             rejected = LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
@@ -197,6 +202,40 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
             return rejected
         j_isg, alpha, beta = th[0], th[1], th[2]
         ratio, keq_est = alpha / beta, alpha * alpha / beta
+    timing = None
+    if config.max_timing_s > 0:
+        # two senders: the engine speed's timing against the ISG's, fitted (learning.fit_isg_side,
+        # engine_timing), with the timestamps' own say (0) and its σ (the senders' latency spread)
+        # as the prior; the speeds are then moved by it (shift_means) for everything after
+        stats = {}
+        (th_t, _, _), _ = fit_isg_side(ts, m_e, m_i, u + (c_sample / ratio) * (m_e - m_i / ratio) - d_known * m_i,
+                                       rows_isg, sample_weight=chain[0], sample_torque=chain[1], lost=lost_e,
+                                       lost_isg=lost_i, chain_damping_ratio=ratio if config.joint_chain_damping
+                                       else None, stats=stats, engine_timing=True)
+        tau, sigma = stats.get("timing_s", math.nan), stats.get("timing_sigma_s", math.inf)
+        prior = config.timing_prior_s
+        if math.isfinite(tau) and math.isfinite(sigma) and abs(tau) <= config.max_timing_s:
+            tau *= prior ** 2 / (prior ** 2 + sigma ** 2)
+            sigma_post = prior * sigma / math.hypot(prior, sigma)
+            # the parameters' σ carry the timing's: refits at τ ± σ (0.3 ms moved Keq by 12 % on
+            # our plant's log, so a timing the data pin down badly must not look certain)
+            spread = []
+            for t_k in (tau - sigma_post, tau + sigma_post):
+                _, (th_k, _, _), _, rej = fit_isg(shift_means(m_e, t_k / ts), ratio, rows_isg, chain)
+                spread.append(None if rej is not None else th_k)
+            m_e = shift_means(m_e, tau / ts)
+            u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, chain)
+            if rejected is not None:
+                return rejected
+            j_isg, ratio = th[0], th[1] / th[2]
+            if all(x is not None for x in spread):
+                lo_t, hi_t = spread
+                half = {"inertia_isg": (hi_t[0] - lo_t[0]) / 2, "gear_ratio": (hi_t[1] / hi_t[2] - lo_t[1] / lo_t[2]) / 2,
+                        "keq": (hi_t[1] ** 2 / hi_t[2] - lo_t[1] ** 2 / lo_t[2]) / 2}
+                std = {k: math.hypot(v, half[k]) if k in half else v for k, v in std.items()}
+            else:
+                std = {k: math.inf for k in std}
+            timing = (tau, sigma_post)
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
     # unfired rows; the compression harmonics are functions of the (known) crank angle, so they

@@ -191,7 +191,8 @@ def _isg_rows(ts, m_e, m_i, u, sel, sample_weight=None, sample_torque=None):
 
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
                  sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
-                 lost_sigma=None, chain_damping_ratio: float | None = None):
+                 lost_sigma=None, chain_damping_ratio: float | None = None, stats: dict | None = None,
+                 engine_timing: bool = False):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
@@ -216,6 +217,13 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         # one regressor, the chain's twist rate θ̇ = m̄_E − m̄_I/i (i from the previous pass): the
         # chain's damping beyond the known part, (C_x/i)·θ̇ on the ISG side
         cols += [0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / chain_damping_ratio]
+    if engine_timing:
+        # the engine angle's timing error τ (s) against the ISG's: a_E(t + τ) ≈ a_E(t) + τ·ω_E(t),
+        # so α·τ times the weighted kernel average of the instantaneous engine speed; linear in
+        # the fit (a shifted, re-interpolated speed would trade the timing against the smoothing
+        # of the speed noise the interpolation does)
+        ws = np.ones(len(m_e)) if sample_weight is None else np.asarray(sample_weight, float)
+        cols += [kernel_average(ws * np.r_[0.5 * (m_e[:-1] + m_e[1:]), m_e[-1]])]
     steps = step_columns(np.asarray(lost, bool), blocks, sel, with_samples=True) if lost is not None else []
     rows = row_operator(sel)
     # summing adjacent rows can make a short block's intercept or a step redundant: keep what adds rank
@@ -226,6 +234,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     x = np.column_stack([base] + step_cols) if step_cols else base
     y = rows(dm_i)
     g, cov, cond = _lstsq(rows(x), y)
+    final = [rows(x), y]                      # the last solve's design and target (stats)
     prior = None
     if lost_sigma is not None and steps and np.all(np.isfinite(g[:3])):
         # a lost engine speed's estimate with a known σ_j (rad/s) bounds its angle offset: the step
@@ -245,10 +254,12 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     def solve(extra):
         xs = rows(np.column_stack([x] + extra))
         if prior is None:
+            final[:] = [xs, y]
             return _lstsq(xs, y)
         pr = np.zeros((len(prior), xs.shape[1]))
         pr[:, :x.shape[1]] = prior
-        return _lstsq(np.vstack([xs, pr]), np.r_[y, np.zeros(len(pr))])
+        final[:] = [np.vstack([xs, pr]), np.r_[y, np.zeros(len(pr))]]
+        return _lstsq(*final)
 
     if prior is not None:
         g, cov, cond = solve([])
@@ -272,7 +283,30 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         "keq": _std(np.r_[-keq / g[0], 2 * keq / g[1], -keq / g[2], z], cov),
         "gear_ratio": _std(np.r_[0.0, 1.0 / g[2], -g[1] / g[2] ** 2, z], cov),
     }
+    if stats is not None:      # the residual of the last solve (ω̇_ISG rows, (rad/s²)²) and its dof
+        resid = final[1] - final[0] @ g
+        stats.update(rss=float(resid @ resid), dof=len(resid) - final[0].shape[1])
+        if engine_timing:
+            q = len(cols) - 1
+            tau = g[q] / g[1]
+            jac = np.zeros(len(g))
+            jac[1], jac[q] = -tau / g[1], 1.0 / g[1]
+            stats.update(timing_s=float(tau), timing_sigma_s=_std(jac, cov))
     return (theta, std, cond), int(sel.sum())
+
+
+def shift_means(means: np.ndarray, shift: float) -> np.ndarray:
+    """Interval means (uniform interval) moved by `shift` intervals: the means over the intervals
+    ending at t_k + shift·T, from the cubic spline of the cumulative sum (the angle) at the
+    interval ends; exact for shift = 0, extrapolated by the spline at the ends."""
+    from scipy.interpolate import CubicSpline
+    m = np.asarray(means, float)
+    if shift == 0.0:
+        return m.copy()
+    k = np.arange(-1, len(m))
+    f = CubicSpline(k, np.r_[0.0, np.cumsum(m)])
+    j = np.arange(len(m)) + shift
+    return f(j) - f(j - 1.0)
 
 
 def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, rows_mask,

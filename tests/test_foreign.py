@@ -24,12 +24,12 @@ def informed_params(truth: dict) -> dict:
                 damper_damping=p6["C23"], isg_damping=p6["Ce6"])
 
 
-def run(name: str, tmp_path) -> tuple[dict, dict]:
+def run(name: str, tmp_path, *extra: str) -> tuple[dict, dict]:
     truth = json.loads((FOREIGN / f"{name}.truth.json").read_text())
     params, out = tmp_path / "params.json", tmp_path / "out.json"
     params.write_text(json.dumps(informed_params(truth)))
     args = [str(FOREIGN / truth["log_file"]), "--dbc", str(FOREIGN / Path(truth["dbc"]).name),
-            "--params", str(params), "--json", str(out), "-q"]
+            "--params", str(params), "--json", str(out), "-q", *extra]
     for role, sig in truth["mapping"].items():
         args += ["--map", f"{role}={sig}"]
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
@@ -47,9 +47,18 @@ MEASURED = {
 }
 
 
-@pytest.mark.parametrize("name", sorted(MEASURED))
-def test_informed_learning_on_a_foreign_drivetrain(name, tmp_path):
-    truth, res = run(name, tmp_path)
+# --estimate-timing (the engine speed's timing fitted: the simulator's EMS frames leave 0.2 ms
+# later after their sample than the MCU's): measured at the commit that added it
+MEASURED_TIMING = {
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.34, 1.15, 0.00, 4.14, 2.36),
+}
+
+
+@pytest.mark.parametrize("name,timing", [(n, False) for n in sorted(MEASURED)] +
+                         [(n, True) for n in sorted(MEASURED_TIMING)])
+def test_informed_learning_on_a_foreign_drivetrain(name, timing, tmp_path):
+    truth, res = run(name, tmp_path, *(["--estimate-timing"] if timing else []))
     (start,), (true,) = res["starts"], truth["starts"]
     assert start["params_accepted"], start["reasons"]
     got = {"resonance": start["resonance_frequency_hz"] / true["f_res_true_torque_cwt"],
@@ -57,5 +66,5 @@ def test_informed_learning_on_a_foreign_drivetrain(name, tmp_path):
            "keq": start["keq"] / true["keq"], "i": start["gear_ratio"] / true["gear_ratio"],
            "inertia_isg": start["inertia_isg"] / true["inertia_isg"],
            "inertia_ice": start["inertia_ice"] / true["inertia_ice"]}
-    for (key, ratio), measured in zip(got.items(), MEASURED[name]):
+    for (key, ratio), measured in zip(got.items(), (MEASURED_TIMING if timing else MEASURED)[name]):
         assert abs(ratio - 1) * 100 <= max(1.5 * measured, 0.1), (key, 100 * (ratio - 1), measured)

@@ -53,6 +53,13 @@ from tools.plot import Recorder, aligned_truth, plot_starts, print_table, requir
 from tools.rig.replay_bus import ReplayBus
 
 TIMEOUT_CYCLES = 3.0
+# s: how far two senders' sample instants may be off what their timestamps say (a frame's latency,
+# queueing and transmission on a busy bus: 0.15-2 ms); with --estimate-timing the learning looks
+# for the engine speed's timing within it (ecu.analysis, AnalysisConfig.max_timing_s).  Off by
+# default: foreign-sim, 14 clean starts, mean Keq 3.74 -> 0.98 %, J_ISG 7.10 -> 3.28 %, i 0.14 ->
+# 0.05 % (the estimate 0.17-0.23 ms against the true 0.19-0.22); 14 noisy starts Keq 3.22 -> 5.00 %,
+# max 6.5 -> 18.4 % (the speed noise biases the estimate: up to 1.2 ms)
+MAX_TIMING_S = 2e-3
 # how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
 # the sender's period; a torque on the bus is the controller's value at the sample instant.
 # Our own DBC's IsgTorque is a mean (its comment): the contract path does not resample.
@@ -103,12 +110,13 @@ class Analyzer:
     """Runs the ECU pipeline over the frames of one source after the other."""
 
     def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02,
-                 sampling: dict | None = None):
+                 sampling: dict | None = None, estimate_timing: bool = False):
         self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
         self.extract = Extract(db, roles, strict=contract)
         self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
         self.frames, self.ever_rx = Counter(), set()     # ever_rx: input messages the ECU accepted
         self.sampling = sampling_of(roles, sampling or {})
+        self.estimate_timing = estimate_timing
 
     def run(self, source: str, chunks, progress=lambda n: None) -> None:
         self.source, first = source, len(self.pipe.reports)
@@ -193,6 +201,11 @@ class Analyzer:
         cycle = round(ref.period, 6)
         self.clock = (clock, cycle)
         pipe.set_input_cycle(cycle)
+        if self.estimate_timing and roles["engine_speed"].message.name != roles["motor_speed"].message.name:
+            # two senders: their relative timing is known only to the latency spread of the bus
+            spread = math.hypot(*(grids[roles[r].message.name].jitter_s for r in ("engine_speed", "motor_speed")))
+            pipe.analysis_config = dataclasses.replace(pipe.analysis_config, max_timing_s=MAX_TIMING_S,
+                                                       timing_prior_s=max(spread / 2, 1e-5))
         target = ref.t0 + ref.period * np.arange(ref.seq[0], ref.seq[-1] + 1)
         for name in sorted(set(need) - {clock}):
             if grids[name].period < ref.period / 1.5:
@@ -297,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampling", action="append", metavar="ROLE=mean|point",
                    help="how a mapped role was sampled: mean over the sender's period (default for speeds) "
                         "or the value at the sample instant (default for motor_torque); repeat")
+    p.add_argument("--estimate-timing", action="store_true",
+                   help="fit the engine speed's timing against the motor's (two senders; clean logs: see README)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="one figure per start (-startN added when several)")
     p.add_argument("--params", metavar="PATH", help="nominal observer model (JSON/TOML), as python -m ecu")
@@ -424,7 +439,8 @@ class LogAnalysis:
                        "warnings": self.warnings})
 
 
-def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, learn=True,
+def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=False,
+                 learn=True,
                  vpo=15, tick_ms=20.0, progress=None, stdin=None) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
     ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
@@ -434,7 +450,7 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
     db = load_db(dbc)
     contract, roles = resolve_roles(db, dict(mapping or {}), dict(units or {}))
     analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms),
-                        tick_ms / 1000.0, dict(sampling or {}))
+                        tick_ms / 1000.0, dict(sampling or {}), estimate_timing)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
         source = LogSource([src], stdin=stdin)
@@ -461,7 +477,7 @@ def analyze(paths, dbc=None, mapping=None, params=None, **options) -> list[Start
     is one recording.  dbc: None (ours), a path or a cantools Database.  mapping: {role:
     "MESSAGE.SIGNAL"} for another DBC (roles: engine_speed, motor_speed, motor_torque,
     fuel_injection, damper_torque_true).  params: the nominal observer model, a JSON/TOML path,
-    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, sampling={role:
+    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=False, sampling={role:
     "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0.
 
     Returns one StartResult per complete start (``.to_dict()`` is the --json entry); the log's
@@ -484,6 +500,7 @@ def run(args) -> int:
         result = analyze_logs(args.logs, args.dbc, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
                               args.params, units=parse_pairs(args.unit, "--unit", "UNIT"),
                               sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
+                              estimate_timing=args.estimate_timing,
                               learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms, progress=bar.update)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
