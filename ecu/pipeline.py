@@ -8,13 +8,14 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from dbc import EcuState, FaultFlag
 
 from .analysis import AnalysisConfig, StartAnalysis, Window, analyse
+from .identify import identify, reestimate, with_learned
 from .eskf import Eskf, EskfTuning
 from .model import DrivetrainModel
 from .sample import Sample
@@ -47,6 +48,10 @@ class StartReport:
     model_after: DrivetrainModel
     samples: int
     window: Window | None = field(default=None, repr=False, compare=False)   # the analysed samples
+    # the model the start's estimate ran on: "nominal" (configured), "identified" (from this or an
+    # earlier start's log alone, ecu.identify), "learned" (an earlier start's accepted set)
+    model_source: str = "nominal"
+    assumptions: tuple = ()
 
     def to_dict(self) -> dict:
         """The `tools.analyze --json` start schema."""
@@ -68,6 +73,8 @@ class StartReport:
             "reasons": list(a.reasons),
             "samples": self.samples,
             "analysis_ms": 1e3 * a.analysis_time_s,
+            "model_source": self.model_source,
+            "assumptions": list(self.assumptions),
         }
 
 
@@ -78,6 +85,8 @@ class EcuPipeline:
     start_config: StartConfig = field(default_factory=StartConfig)
     analysis_config: AnalysisConfig = field(default_factory=AnalysisConfig)
     learn: bool = True              # switch the ESKF to accepted learned parameters
+    # blind: no nominal model; the first start identifies one from its own samples (ecu.identify)
+    identify: bool = False
     cycle_s: float | None = None    # input cycle (DBC); None: the first sample's interval
     # True: a finished start's analysis waits for complete_analysis() (the ECU's tick runs it
     # after its cyclic sends); False: feed() runs it and returns the report at once
@@ -99,6 +108,10 @@ class EcuPipeline:
         self.last_t = None
         self._fuel = None                       # the last FuelInjection seen (None: not sent)
         self._finished = None                   # (rows, t_end, cycle) of a start awaiting analysis
+        # what the ESKF's model is: blind (a placeholder until a start identifies one), nominal,
+        # identified or learned (StartReport.model_source)
+        self.model_source = "blind" if self.identify else "nominal"
+        self.assumptions: tuple = ()
 
     # ------------------------------------------------------------------------------------
     def set_input_cycle(self, cycle_s: float) -> None:
@@ -230,24 +243,53 @@ class EcuPipeline:
                         filled_engine=(np.array(cols[7], int) & FILLED_ENGINE) > 0,
                         filled_isg=(np.array(cols[7], int) & FILLED_ISG) > 0,
                         spring_torque=np.array(cols[9]))
-        before = self.model
-        result = analyse(window, before, self.analysis_config)
+        before, source = self.model, self.model_source
+        if source == "blind":
+            # the estimate ran on a placeholder: identify a first model from this start's samples,
+            # then run its ESKF again on that model before the analysis (ecu.identify)
+            found = identify(window)
+            if found.model is None:
+                result = analyse(window, before, self.analysis_config)
+                why = f"no model: {found.reason}"
+                result = replace(result, resonance=replace(result.resonance, frequency_hz=math.nan, reason=why),
+                                 learning=replace(result.learning, accepted=False, reason=why),
+                                 natural_frequency_hz=math.nan, damping_ratio=math.nan,
+                                 reasons=(f"no resonance: {why}", f"learning rejected: {why}"))
+            else:
+                before, source, self.assumptions = found.model, "identified", found.assumptions
+                window = reestimate(window, before, self.tuning)
+                result = analyse(window, before, self.analysis_config)
+                if result.learning.accepted:
+                    # the first model is rough (its J_ICE a guess): once more on what the start
+                    # taught, so that its torque estimate and scalogram are the drivetrain's
+                    before = with_learned(before, result.learning.params())
+                    window = reestimate(window, before, self.tuning)
+                    result = analyse(window, before, self.analysis_config)
+                if self.learn:            # the next start's ESKF runs on it at least
+                    self._use(found.model, "identified", cycle)
+        else:
+            result = analyse(window, before, self.analysis_config)
         after = before
         self.faults &= ~(FaultFlag.NO_RESONANCE | FaultFlag.LEARNING_REJECTED)
         if result.resonance.reason is not None:
             self.faults |= FaultFlag.NO_RESONANCE
         if result.learning.accepted:
-            after = before.with_learned(**result.learning.params())
+            after = with_learned(before, result.learning.params())
             if self.learn:
-                self.model = after
-                self.eskf.set_model(after)
-                self.eskf.warm(cycle)
+                self._use(after, "learned", cycle)
         else:
             self.faults |= FaultFlag.LEARNING_REJECTED
-        report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows), window)
+        report = StartReport(self.start_id, float(window.t[0]), t_end, result, before, after, len(rows), window,
+                             source, self.assumptions if source != "nominal" else ())
         self.reports.append(report)
         self.state = EcuState.REPORTED
         return report
+
+    def _use(self, model: DrivetrainModel, source: str, cycle: float) -> None:
+        """The ESKF runs on `model` from the next sample on."""
+        self.model, self.model_source = model, source
+        self.eskf.set_model(model)
+        self.eskf.warm(cycle)
 
     @property
     def in_progress(self) -> bool:

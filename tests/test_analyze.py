@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 import dbc
+from ecu.model import DrivetrainModel
 from ecu.frames import InputDecoder
 from ecu.pipeline import EcuPipeline
 from ecu.service import EcuService
@@ -310,7 +311,10 @@ def test_foreign_dbc_same_instants(log2, ref2, tmp_path):
     read as a 3 ms sampling phase: timestamps cannot tell latency from phase; ecu.resample.)"""
     ref = ref2
     dbc_path, log = to_oem(log2, tmp_path)
-    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP, "--sampling", "motor_torque=mean")
+    params = tmp_path / "nominal.json"            # the same nominal model (else: blind, --identify)
+    params.write_text(json.dumps(DrivetrainModel().as_dict()))
+    nominal = ["--params", str(params), "--sampling", "motor_torque=mean"]
+    rc, _, err, res = analyze(tmp_path, log, "--dbc", dbc_path, *OEM_MAP, *nominal)
     assert rc == 0, err
     assert res["inputs"]["mode"] == "mapped" and res["inputs"]["cycle_s"] == 0.01
     assert res["frames"]["unknown_id"] == 512 and res["frames"]["decoded"] == 1024
@@ -326,7 +330,7 @@ def test_foreign_dbc_same_instants(log2, ref2, tmp_path):
     for suffix, text in ((".kcd", db.as_kcd_string()), (".sym", db.as_sym_string())):   # other formats
         other = dbc_path.with_suffix(suffix)
         other.write_text(text)
-        rc, _, err, same = analyze(tmp_path, log, "--dbc", other, *OEM_MAP, "--sampling", "motor_torque=mean")
+        rc, _, err, same = analyze(tmp_path, log, "--dbc", other, *OEM_MAP, *nominal)
         assert rc == 0 and [comparable(s) for s in same["starts"]] == [comparable(s) for s in res["starts"]]
 
 

@@ -1,7 +1,7 @@
 """Logs of a drivetrain simulator this project did not write (../shared/foreign-sim: its own
 integrator, engine, ISG speed loop, sensors and bus; a foreign DBC; truth files).  In-process
-tools.analyze, informed mode as the folder's README defines it: the design data exact, Keq, J_ISG
-and J_ICE 20 % low.  The bounds are ~1.5 x the errors measured (the commit that last set them says where).
+tools.analyze, informed mode as the folder's README defines it (the design data exact, Keq, J_ISG
+and J_ICE 20 % low) and blind (no --params: ecu.identify).  The bounds are ~1.5 x the errors measured (the commit that last set them says where).
 Skipped where ../shared/foreign-sim is absent."""
 import contextlib
 import io
@@ -24,12 +24,12 @@ def informed_params(truth: dict) -> dict:
                 damper_damping=p6["C23"], isg_damping=p6["Ce6"])
 
 
-def run(name: str, tmp_path, *extra: str) -> tuple[dict, dict]:
+def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, dict]:
     truth = json.loads((FOREIGN / f"{name}.truth.json").read_text())
     params, out = tmp_path / "params.json", tmp_path / "out.json"
     params.write_text(json.dumps(informed_params(truth)))
     args = [str(FOREIGN / truth["log_file"]), "--dbc", str(FOREIGN / Path(truth["dbc"]).name),
-            "--params", str(params), "--json", str(out), "-q", *extra]
+            *([] if blind else ["--params", str(params)]), "--json", str(out), "-q", *extra]
     for role, sig in truth["mapping"].items():
         args += ["--map", f"{role}={sig}"]
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
@@ -55,10 +55,18 @@ MEASURED_TIMING = {
 }
 
 
-@pytest.mark.parametrize("name,timing", [(n, False) for n in sorted(MEASURED)] +
-                         [(n, True) for n in sorted(MEASURED_TIMING)])
-def test_informed_learning_on_a_foreign_drivetrain(name, timing, tmp_path):
-    truth, res = run(name, tmp_path, *(["--estimate-timing"] if timing else []))
+# blind: the log, the DBC and the mapping only (ecu.identify, then the learning), measured
+MEASURED_BLIND = {
+    "simA05_case05_f16p80_1start_clean": (0.19, 0.01, 1.98, 0.08, 7.62, 0.80),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.17, 2.89, 0.09, 8.72, 3.05),
+}
+CASES = ([(n, "informed") for n in sorted(MEASURED)] + [(n, "timing") for n in sorted(MEASURED_TIMING)]
+         + [(n, "blind") for n in sorted(MEASURED_BLIND)])
+
+
+@pytest.mark.parametrize("name,mode", CASES)
+def test_learning_on_a_foreign_drivetrain(name, mode, tmp_path):
+    truth, res = run(name, tmp_path, *(["--estimate-timing"] if mode == "timing" else []), blind=mode == "blind")
     (start,), (true,) = res["starts"], truth["starts"]
     assert start["params_accepted"], start["reasons"]
     got = {"resonance": start["resonance_frequency_hz"] / true["f_res_true_torque_cwt"],
@@ -66,5 +74,15 @@ def test_informed_learning_on_a_foreign_drivetrain(name, timing, tmp_path):
            "keq": start["keq"] / true["keq"], "i": start["gear_ratio"] / true["gear_ratio"],
            "inertia_isg": start["inertia_isg"] / true["inertia_isg"],
            "inertia_ice": start["inertia_ice"] / true["inertia_ice"]}
-    for (key, ratio), measured in zip(got.items(), (MEASURED_TIMING if timing else MEASURED)[name]):
+    assert start["model_source"] == ("identified" if mode == "blind" else "nominal")
+    table = {"informed": MEASURED, "timing": MEASURED_TIMING, "blind": MEASURED_BLIND}[mode]
+    for (key, ratio), measured in zip(got.items(), table[name]):
         assert abs(ratio - 1) * 100 <= max(1.5 * measured, 0.1), (key, 100 * (ratio - 1), measured)
+
+
+def test_blind_starts_seed_each_other(tmp_path):
+    """A two-start log, blind: the first start runs on the model identified from its own samples,
+    the second on the first's learned set, both saying what they assumed."""
+    _, res = run("simA06_case06_f18p40_2starts_clean", tmp_path, blind=True)
+    assert [s["model_source"] for s in res["starts"]] == ["identified", "learned"]
+    assert all(s["params_accepted"] and any("linear" in a for a in s["assumptions"]) for s in res["starts"])

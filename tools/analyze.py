@@ -310,6 +310,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampling", action="append", metavar="ROLE=mean|point",
                    help="how a mapped role was sampled: mean over the sender's period (default for speeds) "
                         "or the value at the sample instant (default for motor_torque); repeat")
+    p.add_argument("--identify", action="store_true",
+                   help="blind: identify the drivetrain from the log (default with another DBC and no --params)")
     p.add_argument("--estimate-timing", action="store_true",
                    help="fit the engine speed's timing against the motor's (two senders; clean logs: see README)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
@@ -354,11 +356,11 @@ def load_params_model(params=None):
         raise UsageError(str(exc)) from None
 
 
-def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.0) -> Recorder:
+def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.0, identify: bool = False) -> Recorder:
     from ecu.analysis import AnalysisConfig
     if vpo < 1 or not 1.0 <= tick_ms <= 1000.0:
         raise UsageError("--vpo must be >= 1 and --tick-ms between 1 and 1000")
-    return Recorder(model=model, learn=learn,
+    return Recorder(model=model, learn=learn, identify=identify,
                     analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=vpo))
 
 
@@ -397,6 +399,8 @@ class StartResult:
     reasons: list
     samples: int
     analysis_ms: float
+    model_source: str
+    assumptions: list
     source: str
     truth: dict | None = None
     report: object = dataclasses.field(default=None, repr=False, compare=False)
@@ -440,7 +444,7 @@ class LogAnalysis:
 
 
 def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=False,
-                 learn=True,
+                 identify=None, learn=True,
                  vpo=15, tick_ms=20.0, progress=None, stdin=None) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
     ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
@@ -449,7 +453,10 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
     from tools.logio.readers import LogSource, expand_sources
     db = load_db(dbc)
     contract, roles = resolve_roles(db, dict(mapping or {}), dict(units or {}))
-    analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms),
+    if identify is None:        # blind where nothing describes the drivetrain: another DBC, no params
+        identify = params is None and dbc is not None and not contract
+    analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms,
+                                                           bool(identify)),
                         tick_ms / 1000.0, dict(sampling or {}), estimate_timing)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
@@ -477,7 +484,8 @@ def analyze(paths, dbc=None, mapping=None, params=None, **options) -> list[Start
     is one recording.  dbc: None (ours), a path or a cantools Database.  mapping: {role:
     "MESSAGE.SIGNAL"} for another DBC (roles: engine_speed, motor_speed, motor_torque,
     fuel_injection, damper_torque_true).  params: the nominal observer model, a JSON/TOML path,
-    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=False, sampling={role:
+    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=False, identify=None (blind: identify the
+    drivetrain from the log; default: with another DBC and no params), sampling={role:
     "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0.
 
     Returns one StartResult per complete start (``.to_dict()`` is the --json entry); the log's
@@ -500,7 +508,7 @@ def run(args) -> int:
         result = analyze_logs(args.logs, args.dbc, parse_pairs(args.map, "--map", "MESSAGE.SIGNAL"),
                               args.params, units=parse_pairs(args.unit, "--unit", "UNIT"),
                               sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
-                              estimate_timing=args.estimate_timing,
+                              estimate_timing=args.estimate_timing, identify=args.identify or None,
                               learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms, progress=bar.update)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)

@@ -1,0 +1,121 @@
+"""Blind identification: a drivetrain model from one start window, with no nominal model.  Pure
+numerics, no I/O.
+
+An engineer with a vehicle log has the speeds, the motor torque and perhaps a fuel flag, but no
+design data.  `identify(window)` builds the first model from the start itself:
+
+1. the gear ratio from the speeds: the ratio of the angles the two shafts turned while fired
+   (the chain's twist changes by a fraction of a radian against hundreds of radians turned);
+2. J_ISG, α = Keq/i, β = Keq/i² from the ISG-side equation over every unfired sample that turns
+   (ecu.learning.fit_isg_side with a linear chain and one offset: wide priors, no thresholds);
+3. then the regular learning (ecu.analysis.learn) from that model: loaded rows, the chain's
+   damping fitted, J_ICE from the engine equation.
+
+What one start cannot tell, the model assumes and says so (`Identified.assumptions`): the chain
+is linear (no backlash, no damper stages: the linear fallback; a lash or a stage change shows in
+the learning only as a change of offset between row blocks), the damper's and the ISG's damping
+are not known apart from what the learning's chain-damping regressor takes up.
+
+`reestimate(window, model)` runs the ESKF over the window's samples again on the identified
+model: the first start's torque estimate ran on a placeholder, so its scalogram is not the
+drivetrain's.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .eskf import Eskf, EskfTuning
+from .learning import fit_isg_side
+from .model import DrivetrainModel, ModelError
+
+# the linear fallback: no backlash, no damper stages (K1 = K2, no stage limit), no known damping
+LINEAR = dict(backlash_angle=0.0, damper_limit_angle=0.0, damper_damping=0.0, isg_damping=0.0, chain="linear")
+ASSUMED = ("chain linear: no gear backlash, one damper stage (the linear fallback)",
+           "damper and ISG damping not known: the chain's damping fitted with the learning")
+
+
+@dataclass(frozen=True)
+class Identified:
+    """A first model of the drivetrain (None where it could not be identified) and why."""
+    model: DrivetrainModel | None
+    reason: str | None = None
+    assumptions: tuple[str, ...] = ASSUMED
+    gear_ratio_from_speeds: float = math.nan
+    details: dict = field(default_factory=dict)
+
+
+def _rows(mask: np.ndarray) -> np.ndarray:
+    return mask[:-2] & mask[1:-1] & mask[2:]
+
+
+def gear_ratio_from_speeds(engine_speed, isg_speed, fired, lost=None) -> float:
+    """i = Σω_ISG / Σω_ICE over the fired samples both measured (rad/s; NaN if none turn)."""
+    me, mi = np.asarray(engine_speed, float), np.asarray(isg_speed, float)
+    use = np.asarray(fired, bool) & np.isfinite(me) & np.isfinite(mi) & (me > 0)
+    if lost is not None:
+        use &= ~np.asarray(lost, bool)
+    if use.sum() < 10 or not me[use].sum() > 0:
+        return math.nan
+    return float(mi[use].sum() / me[use].sum())
+
+
+def identify(window, rest_speed: float = 3.0) -> Identified:
+    """First model from a start window (ecu.analysis.Window).  rest_speed (rad/s): samples of an
+    engine turning slower than this carry no information on the chain (noise, rocking)."""
+    m_e, m_i, u = (np.asarray(v, float) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
+    lost_e, lost_i = window.lost()
+    fired = np.asarray(window.fired, bool)
+    i0 = gear_ratio_from_speeds(m_e, m_i, fired, lost_e | lost_i)
+    if not (math.isfinite(i0) and i0 > 0):
+        return Identified(None, "the gear ratio cannot be identified: the engine never turned fired "
+                                "with both speeds measured")
+    turning = ~fired & (m_e > rest_speed) & ~lost_e & ~lost_i
+    rows = _rows(turning)
+    if rows.sum() < 12:
+        return Identified(None, f"too few unfired samples with the engine turning ({int(rows.sum())}) to "
+                                "identify the chain", gear_ratio_from_speeds=i0)
+    (th, _, _), _ = fit_isg_side(window.ts, m_e, m_i, u, rows, chain_damping_ratio=i0)
+    j_isg, alpha, beta = th[0], th[1], th[2]
+    if not (j_isg > 0 and alpha > 0 and beta > 0):
+        return Identified(None, "the ISG-side equation gives no positive inertia and stiffness (J_ISG "
+                                f"{j_isg:.3g}, α {alpha:.3g}, β {beta:.3g}): the mapping or the units may "
+                                "be wrong", gear_ratio_from_speeds=i0)
+    keq = alpha * alpha / beta
+    # J_ICE: a first guess only (the learning's engine equation replaces it): the inertia that
+    # gives the model the mode the ISG side implies if both sides shared the chain equally
+    j_ice = i0 * i0 * j_isg
+    try:
+        model = DrivetrainModel(keq=keq, gear_ratio=alpha / beta, inertia_isg=j_isg, inertia_ice=j_ice,
+                                damper_stiffness_stage1=keq, damper_stiffness_stage2=keq, **LINEAR)
+    except ModelError as exc:
+        return Identified(None, f"no plausible first model: {exc}", gear_ratio_from_speeds=i0)
+    return Identified(model, None, gear_ratio_from_speeds=i0,
+                      details={"first_pass": {"keq": keq, "gear_ratio": alpha / beta, "inertia_isg": j_isg}})
+
+
+def with_learned(model: DrivetrainModel, learned: dict) -> DrivetrainModel:
+    """The identified model with the learning's values; a linear chain keeps K1 = K2 = Keq."""
+    m = model.with_learned(**learned)
+    if model.chain == "linear":
+        m = replace(m, damper_stiffness_stage1=m.keq, damper_stiffness_stage2=m.keq)
+    return m
+
+
+def reestimate(window, model: DrivetrainModel, tuning: EskfTuning = EskfTuning()):
+    """The window with its torque estimate (damper_torque, spring_torque, valid) run again by an
+    ESKF on `model` over the window's own samples (lost samples as lost)."""
+    eskf = Eskf(model, tuning)
+    eskf.warm(window.ts)
+    lost_e, lost_i = window.lost()
+    m_e, m_i, u = (np.asarray(v, float) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
+    eskf.reset(float(m_e[0]), float(m_i[0]))
+    damper, spring, valid = (np.empty(len(m_e)) for _ in range(3))
+    for k in range(len(m_e)):
+        if k:
+            eskf.step(window.ts, float(u[k]), math.nan if lost_e[k] else float(m_e[k]),
+                      math.nan if lost_i[k] else float(m_i[k]))
+        damper[k], spring[k], valid[k] = eskf.damper_torque, eskf.spring_torque, eskf.valid
+    return replace(window, damper_torque=damper, spring_torque=spring, valid=valid.astype(bool))
