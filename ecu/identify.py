@@ -51,15 +51,32 @@ def _rows(mask: np.ndarray) -> np.ndarray:
     return mask[:-2] & mask[1:-1] & mask[2:]
 
 
-def gear_ratio_from_speeds(engine_speed, isg_speed, fired, lost=None) -> float:
-    """i = Σω_ISG / Σω_ICE over the fired samples both measured (rad/s; NaN if none turn)."""
+MAX_TWIST_RAD = 1.0   # no chain twists by more than this (a start's is ~0.1-0.6 rad)
+
+
+def gear_ratio_from_speeds(engine_speed, isg_speed, fired, lost=None, ts: float = 1.0):
+    """(i, reason): i = Σω_ISG / Σω_ICE over the fired samples both measured (rad/s), and why it
+    is not a gear ratio (None if it is).  The two shafts' angles differ only by the chain's twist,
+    so the ratio of the angles each half of the samples turned may differ by at most
+    MAX_TWIST_RAD over the smaller angle; a speed of another shaft (a wheel), a sign or a unit
+    error breaks that."""
     me, mi = np.asarray(engine_speed, float), np.asarray(isg_speed, float)
     use = np.asarray(fired, bool) & np.isfinite(me) & np.isfinite(mi) & (me > 0)
     if lost is not None:
         use &= ~np.asarray(lost, bool)
     if use.sum() < 10 or not me[use].sum() > 0:
-        return math.nan
-    return float(mi[use].sum() / me[use].sum())
+        return math.nan, "the engine never turned fired with both speeds measured"
+    ratio = float(mi[use].sum() / me[use].sum())
+    idx = np.flatnonzero(use)
+    halves = np.array_split(idx, 2)
+    turned = [float(me[h].sum() * ts) for h in halves]
+    ratios = [float(mi[h].sum() / me[h].sum()) for h in halves]
+    bound = MAX_TWIST_RAD * max(abs(ratio), 1e-9) / max(min(turned), 1e-9) * 2
+    if not ratio > 0 or abs(ratios[0] - ratios[1]) > bound:
+        return ratio, (f"the speed ratio is not constant: motor/engine {ratios[0]:.4g} then {ratios[1]:.4g} "
+                       f"while fired (a gear allows {bound / max(abs(ratio), 1e-9):.2%}): is motor_speed "
+                       "the motor's and engine_speed the crank's, in the right unit?")
+    return ratio, None
 
 
 def identify(window, rest_speed: float = 3.0) -> Identified:
@@ -68,10 +85,9 @@ def identify(window, rest_speed: float = 3.0) -> Identified:
     m_e, m_i, u = (np.asarray(v, float) for v in (window.engine_speed, window.isg_speed, window.isg_torque))
     lost_e, lost_i = window.lost()
     fired = np.asarray(window.fired, bool)
-    i0 = gear_ratio_from_speeds(m_e, m_i, fired, lost_e | lost_i)
-    if not (math.isfinite(i0) and i0 > 0):
-        return Identified(None, "the gear ratio cannot be identified: the engine never turned fired "
-                                "with both speeds measured")
+    i0, why = gear_ratio_from_speeds(m_e, m_i, fired, lost_e | lost_i, window.ts)
+    if why is not None:
+        return Identified(None, f"the gear ratio cannot be identified: {why}", gear_ratio_from_speeds=i0)
     turning = ~fired & (m_e > rest_speed) & ~lost_e & ~lost_i
     rows = _rows(turning)
     if rows.sum() < 12:

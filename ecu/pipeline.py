@@ -265,6 +265,16 @@ class EcuPipeline:
                     before = with_learned(before, result.learning.params())
                     window = reestimate(window, before, self.tuning)
                     result = analyse(window, before, self.analysis_config)
+                if result.learning.accepted and not np.all(window.valid):
+                    # the observer on a model made from these very samples left the physical range
+                    # (|T̂| beyond its torque limit): the sensors contradict each other, e.g. a
+                    # torque in the wrong unit, which scales every learned value alike (f_n stays)
+                    why = ("the model contradicts the sensors: on the model identified from this start "
+                           "the torque estimate left the physical range (a signal in the wrong unit or "
+                           "of another shaft?)")
+                    result = replace(result, learning=replace(result.learning, accepted=False, reason=why),
+                                     natural_frequency_hz=math.nan, damping_ratio=math.nan,
+                                     reasons=result.reasons + (f"learning rejected: {why}",))
                 if self.learn:            # the next start's ESKF runs on it at least
                     self._use(found.model, "identified", cycle)
         else:

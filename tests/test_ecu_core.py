@@ -196,3 +196,19 @@ def test_chain_characteristic_is_continuous_and_odd():
     for th in (0.01, 0.05, 0.1, 0.3):
         assert f(-th) == pytest.approx(-f(th), abs=1e-9)
     assert f(0.01) == 0.0 and f(0.3) > 0
+
+
+def test_a_speed_ratio_that_is_not_constant_is_no_gear_ratio():
+    """ecu.identify: two shafts' angles differ by the chain's twist only; a wheel or a unit error
+    on one of them shows as a ratio that moves between the halves of the fired samples."""
+    import numpy as np
+    from ecu.identify import gear_ratio_from_speeds
+    t = np.arange(120) * 0.01
+    engine = 140.0 + 3.0 * np.sin(2 * np.pi * 14 * t)
+    motor = 2.4 * engine + 0.5 * np.cos(2 * np.pi * 14 * t)          # a twisting chain: a gear
+    fired = np.ones(120, bool)
+    ratio, why = gear_ratio_from_speeds(engine, motor, fired, ts=0.01)
+    assert why is None and abs(ratio / 2.4 - 1) < 1e-3
+    wheel = np.linspace(20.0, 40.0, 120)                               # a vehicle speeding up
+    ratio, why = gear_ratio_from_speeds(engine, wheel, fired, ts=0.01)
+    assert why is not None and "not constant" in why

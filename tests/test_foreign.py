@@ -86,3 +86,23 @@ def test_blind_starts_seed_each_other(tmp_path):
     _, res = run("simA06_case06_f18p40_2starts_clean", tmp_path, blind=True)
     assert [s["model_source"] for s in res["starts"]] == ["identified", "learned"]
     assert all(s["params_accepted"] and any("linear" in a for a in s["assumptions"]) for s in res["starts"])
+
+
+def test_bad_mappings_give_reasons_not_numbers(tmp_path):
+    """A torque in the wrong unit scales every learned value alike (f_n stays): the observer on
+    that model leaves the physical range, so nothing is accepted, and the reason says why."""
+    truth, res = run("simA03_case03_f14p00_1start_clean", tmp_path, "--unit", "motor_torque=10*Nm", blind=True)
+    (start,) = res["starts"]
+    assert not start["params_accepted"]
+    assert any("contradicts the sensors" in r for r in start["reasons"])
+
+
+def test_a_wheel_speed_as_engine_speed_is_no_start_with_its_reason(tmp_path):
+    truth = json.loads((FOREIGN / "simA03_case03_f14p00_1start_clean.truth.json").read_text())
+    args = [str(FOREIGN / truth["log_file"]), "--dbc", str(FOREIGN / "simA_vehicle.dbc"), "-q",
+            "--map", "engine_speed=ESC_WhlSpd.WhlSpdFL", "--unit", "engine_speed=rpm",
+            *(f"--map={r}={s}" for r, s in truth["mapping"].items() if r != "engine_speed")]
+    err = io.StringIO()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+        assert analyze.main(args) == 1
+    assert "the engine never started" in err.getvalue()
