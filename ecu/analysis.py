@@ -159,8 +159,14 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # the damper's C on the chain's twist rate, per sample: C·(Keq_s/K_s)² by its stage
     # (DrivetrainModel.chain_damping); pass 1 takes stage 2 and the nominal Keq
     c_sample = np.full(len(m_i), model.chain_damping(True) if config.known_damper_damping else 0.0)
+    # the rest of the chain's damping (the shafts' own, not design data) is a regressor of the
+    # ISG fit, kept where the data show it (|t| ≥ 2, tested once the rows settle); on our plant
+    # the damper is 0.99 of the chain's compliance and the rest is noise: fitted anyway, it moved
+    # the 15 drivetrains' damping-ratio error 4.4 -> 5.3 %
+    fit_rest = config.joint_chain_damping
 
     def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None, stats=None):
+        nonlocal fit_rest
         """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
         known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
         u_fit = u + (c_sample / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
@@ -168,7 +174,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
                                               damping=config.fit_damping, sample_weight=chain[0],
                                               sample_torque=chain[1],
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma,
-                                              chain_damping_ratio=ratio if config.joint_chain_damping else None,
+                                              chain_damping_ratio=ratio if fit_rest else None,
                                               stats=stats)
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
@@ -203,6 +209,15 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         j_isg, alpha, beta = th[0], th[1], th[2]
         ratio, keq_est = alpha / beta, alpha * alpha / beta
     timing = None
+    if fit_rest:
+        stats = {}
+        fit_isg(m_e, ratio, rows_isg, chain, stats=stats)
+        if not abs(stats.get("rest_damping_t", 0.0)) >= 2.0:
+            fit_rest = False
+            u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, chain)
+            if rejected is not None:
+                return rejected
+            j_isg, ratio = th[0], th[1] / th[2]
     if config.max_timing_s > 0:
         # two senders: the engine speed's timing against the ISG's, fitted (learning.fit_isg_side,
         # engine_timing), with the timestamps' own say (0) and its σ (the senders' latency spread)
@@ -210,8 +225,8 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         stats = {}
         (th_t, _, _), _ = fit_isg_side(ts, m_e, m_i, u + (c_sample / ratio) * (m_e - m_i / ratio) - d_known * m_i,
                                        rows_isg, sample_weight=chain[0], sample_torque=chain[1], lost=lost_e,
-                                       lost_isg=lost_i, chain_damping_ratio=ratio if config.joint_chain_damping
-                                       else None, stats=stats, engine_timing=True)
+                                       lost_isg=lost_i, chain_damping_ratio=ratio if fit_rest else None,
+                                       stats=stats, engine_timing=True)
         tau, sigma = stats.get("timing_s", math.nan), stats.get("timing_sigma_s", math.inf)
         prior = config.timing_prior_s
         if math.isfinite(tau) and math.isfinite(sigma) and abs(tau) <= config.max_timing_s:
@@ -275,8 +290,9 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     if not config.fit_damping:
         # the damping the data show beyond the known C
         c_known = c_design * min(1.0, (alpha * alpha / beta) / model.damper_stiffness_stage2) ** 2
-        joint = th[4] * (alpha / beta) if config.joint_chain_damping else 0.0
-        gamma = (c_known + joint + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
+        # (the joint regressor's own value is not used here: on our plant's 15 drivetrains it took
+        # the damping ratio's error from 4.4 to 11.8 %, the 1-D fit on the residual keeps it at 4.4)
+        gamma = (c_known + fit_chain_damping(ts, m_e, m_i, u_fit, th, rows_isg & has_both, *chain)) \
             / (alpha / beta)
         delta = gamma / (alpha / beta) + d_known
     ratio, keq = alpha / beta, alpha * alpha / beta

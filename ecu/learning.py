@@ -286,6 +286,10 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     if stats is not None:      # the residual of the last solve (ω̇_ISG rows, (rad/s²)²) and its dof
         resid = final[1] - final[0] @ g
         stats.update(rss=float(resid @ resid), dof=len(resid) - final[0].shape[1])
+        if chain_damping_ratio is not None and not damping:
+            z = np.zeros(len(g))
+            z[3] = 1.0
+            stats.update(rest_damping_t=float(g[3] / max(_std(z, cov), 1e-300)))
         if engine_timing:
             q = len(cols) - 1
             tau = g[q] / g[1]
