@@ -30,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "keq, gear_ratio, inertia_isg, inertia_ice, backlash_angle, damper_* …")
     p.add_argument("--store", metavar="PATH", help="learned-parameter store (JSON, written atomically); "
                    "loaded at start-up as the initial model")
+    p.add_argument("--identify", action="store_true",
+                   help="blind: no nominal model; the first start identifies the drivetrain from its own "
+                        "samples (linear chain), later starts run on what was learned (excludes --params)")
     p.add_argument("--max-starts", type=int, metavar="N", help="exit after N analysed starts")
     p.add_argument("--tick-ms", type=float, default=20.0, help="tick period in ms (default 20)")
     p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters (fixed-parameter ESKF)")
@@ -57,6 +60,7 @@ def run(args) -> int:
     import dbc
     from dbc.bus import bus_description, open_bus
 
+    from . import identify
     from .analysis import AnalysisConfig
     from .model import DrivetrainModel, load_model
     from .pipeline import EcuPipeline
@@ -72,8 +76,12 @@ def run(args) -> int:
         dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
     except dbc.DbcError as exc:
         raise dbc.DbcError(f"DBC file {args.dbc or dbc.DBC_PATH}: {exc}") from None
+    if args.identify and args.params:
+        raise ValueError("--identify (blind) and --params (a nominal model) exclude each other")
     try:
         model = load_model(args.params) if args.params else DrivetrainModel()
+        if args.identify:       # what a store's learned values apply to: the linear fallback
+            model = identify.placeholder()
     except RecursionError:      # json/tomllib on absurdly nested input (ecu.model lets it through)
         raise ValueError(f"{args.params}: not a valid parameter file: nested too deeply") from None
     store = None
@@ -87,8 +95,10 @@ def run(args) -> int:
         except StoreError as exc:
             print(json.dumps({"event": "fault", "fault": f"{exc}; using the nominal parameters"}), flush=True)
             store = Store(args.store)
-    pipeline = EcuPipeline(model=model, learn=not args.no_learn,
+    pipeline = EcuPipeline(model=model, learn=not args.no_learn, identify=args.identify and not from_store,
                            analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
+    if from_store:
+        pipeline.model_source = "learned"
     bus = open_bus(args)
     service = EcuService(bus, pipeline, db=db, store=store, max_starts=args.max_starts,
                          tick_s=args.tick_ms / 1000.0)

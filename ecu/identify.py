@@ -112,6 +112,13 @@ def identify(window, rest_speed: float = 3.0) -> Identified:
                       details={"first_pass": {"keq": keq, "gear_ratio": alpha / beta, "inertia_isg": j_isg}})
 
 
+def placeholder() -> DrivetrainModel:
+    """The model a blind ECU starts with (the ESKF needs one; its estimate is marked invalid and
+    not used until a start identified the drivetrain): the default values on the linear chain."""
+    m = DrivetrainModel()
+    return replace(m, damper_stiffness_stage1=m.keq, damper_stiffness_stage2=m.keq, **LINEAR)
+
+
 def with_learned(model: DrivetrainModel, learned: dict) -> DrivetrainModel:
     """The identified model with the learning's values; a linear chain keeps K1 = K2 = Keq."""
     m = model.with_learned(**learned)

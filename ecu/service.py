@@ -208,7 +208,8 @@ class EcuService:
 
     def _send_cyclic(self) -> None:
         """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
-        valid = 0 if self.timed_out or not self.pipeline.estimating else 1
+        # blind (--identify) before the first start identified a model: the ESKF runs on a placeholder
+        valid = 0 if self.timed_out or not self.pipeline.estimating or self.pipeline.model_source == "blind" else 1
         self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
                                              "DisturbanceEst": self.pipeline.eskf.disturbance,
                                              "EstimateValid": valid})

@@ -106,3 +106,84 @@ def test_a_wheel_speed_as_engine_speed_is_no_start_with_its_reason(tmp_path):
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
         assert analyze.main(args) == 1
     assert "the engine never started" in err.getvalue()
+
+
+# ---- the live ECU's code path on a foreign vehicle ------------------------------------------
+def contract_frames(name: str):
+    """A foreign log moved to our contract (EngineData / IsgData with E2E, 10 ms): every role on
+    the engine's sample clock (ecu.resample, as tools.analyze's mapped path does), encoded by the
+    plant's FrameEncoder: what a gateway in front of the ECU would send."""
+    import numpy as np
+
+    import dbc
+    from ecu.resample import fit_grid, hold_to_clock, to_clock
+    from plant.can_front import FrameEncoder
+    from plant.simulate import Sample
+    from tools.decode import decode_arrays
+
+    truth = json.loads((FOREIGN / f"{name}.truth.json").read_text())
+    arrays = decode_arrays(str(FOREIGN / truth["log_file"]), str(FOREIGN / Path(truth["dbc"]).name))
+    ems, mcu = arrays["EMS_1"], arrays["MCU_2"]
+    g_e, g_m = fit_grid(ems["timestamp"]), fit_grid(mcu["timestamp"])
+    t = g_e.instants[1:]
+    engine = to_clock(g_e, ems["EngSpd"], "mean", t, g_e.period)          # rpm stays rpm
+    motor = to_clock(g_m, mcu["MotSpd"], "mean", t, g_e.period)
+    torque = to_clock(g_m, mcu["MotTrq"], "point", t, g_e.period)
+    fuel = hold_to_clock(g_e, ems["FuelInj"], t, 0.03)
+    enc = FrameEncoder(dbc.load())
+    frames = []
+    for k in np.flatnonzero(np.isfinite(engine) & np.isfinite(motor) & np.isfinite(torque)):
+        s = Sample(float(t[k]), float(engine[k]), float(motor[k]), float(torque[k]), bool(fuel[k] > 0.5),
+                   0.0, 0.0, 0.0, 0, "idle")
+        frames += enc.encode(s)[:2]                                       # no PlantTruth
+    return truth, frames
+
+
+@pytest.mark.parametrize("blind", [False, True])
+def test_the_live_ecu_learns_a_foreign_vehicle(blind, tmp_path):
+    """ecu.service.EcuService (the live ECU's tick loop, on the frames' own clock) with the
+    vehicle's design data (python -m ecu --params) or blind (--identify) learns the foreign
+    drivetrain, and tools.analyze on the same frames gives the same numbers."""
+    import can
+
+    from ecu.model import model_from_dict
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import EcuService
+    from tools.rig.replay_bus import ReplayBus
+
+    name = "simB05_case05_f18p90_1start_clean"
+    truth, frames = contract_frames(name)
+    model = None if blind else model_from_dict(informed_params(truth))
+    pipe = EcuPipeline(identify=True) if blind else EcuPipeline(model=model)
+    bus, events = ReplayBus(), []
+    svc = EcuService(bus, pipe, emit=events.append)
+    now = frames[0].timestamp
+    for msg in frames:
+        while msg.timestamp > now:
+            svc.tick(now)
+            now += 0.02
+        bus.append(msg)
+    for _ in range(20):
+        svc.tick(now)
+        now += 0.02
+    (report,) = [e for e in events if e["event"] == "report"]
+    true = truth["starts"][0]
+    assert report["params_accepted"], report["reasons"]
+    assert report["model_source"] == ("identified" if blind else "nominal")
+    assert abs(report["natural_frequency_hz"] / true["f2_eigen_stage2"] - 1) < 0.02
+    assert abs(report["keq"] / true["keq"] - 1) < 0.06
+    log = tmp_path / "contract.log"
+    with can.Logger(str(log)) as logger:
+        for m in frames:
+            logger.on_message_received(m)
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps(informed_params(truth)))
+    out = tmp_path / "out.json"
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        assert analyze.main([str(log), "--json", str(out), "-q",
+                             *(["--identify"] if blind else ["--params", str(params)])]) == 0
+    (start,) = json.loads(out.read_text())["starts"]
+    for key in ("resonance_frequency_hz", "natural_frequency_hz", "keq", "gear_ratio", "inertia_isg",
+                "inertia_ice", "model_source", "params_accepted"):
+        assert start[key] == pytest.approx(report[key], rel=1e-9) if isinstance(start[key], float) \
+            else start[key] == report[key], key
