@@ -187,3 +187,25 @@ def test_the_live_ecu_learns_a_foreign_vehicle(blind, tmp_path):
                 "inertia_ice", "model_source", "params_accepted"):
         assert start[key] == pytest.approx(report[key], rel=1e-9) if isinstance(start[key], float) \
             else start[key] == report[key], key
+
+
+def test_the_foreign_report(tmp_path):
+    """tools.paper.foreign on a folder of one log: both modes, a summary against the targets,
+    one row per start with its reasons, the known causes."""
+    from tools.paper import foreign
+    name = "simB03_case03_f15p80_1start_clean"
+    folder = tmp_path / "logs"
+    folder.mkdir()
+    for f in (f"{name}.log", f"{name}.truth.json", "simB_vehicle.dbc"):
+        (folder / f).symlink_to(FOREIGN / f)
+    out = tmp_path / "foreign.md"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert foreign.main([str(folder), "--out", str(out), "--json", str(tmp_path / "f.json")]) == 0
+    text = out.read_text()
+    assert "## informed" in text and "## blind" in text and "| starts learned | 1/1 |" in text
+    assert text.count(f"| {name} | 1 |") == 2 and "Where the misses come from" in text
+    rows = json.loads((tmp_path / "f.json").read_text())
+    assert rows["blind"]["rows"][0]["model_source"] == "identified"
+    assert rows["informed"]["summary"]["natural"][0] < 1.0
+    with contextlib.redirect_stderr(io.StringIO()):
+        assert foreign.main([str(tmp_path), "--out", str(out)]) == 2        # no truth files
