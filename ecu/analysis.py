@@ -129,6 +129,13 @@ def _rows(mask: np.ndarray) -> np.ndarray:
     return mask[:-2] & mask[1:-1] & mask[2:]
 
 
+REST_DAMPING_T = 2.0         # |t| of the chain's fitted rest damping below which it is dropped
+# the chain's compliance outside the damper (1 − Keq/K2, design data) above which the other shafts'
+# damping is looked for: an element with a share s of the compliance damps the chain by C·s², so
+# below 0.1 its damping is < 1 % of its own C.  Our plant: 0.009 (the damper is the chain); the
+# foreign simulator's drivetrains: 0.23-0.91.  Looked for on our plant anyway, the fit took its 15
+# drivetrains' clean Keq error 0.48 -> 0.50 % and the noisy natural frequency max 3.68 -> 3.85 %
+REST_COMPLIANCE = 0.1
 MAX_CORRECTION_SIGMA = 0.5   # rad/s: about the ESKF fill's own error for a lost engine speed (0.6)
 
 
@@ -159,11 +166,11 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # the damper's C on the chain's twist rate, per sample: C·(Keq_s/K_s)² by its stage
     # (DrivetrainModel.chain_damping); pass 1 takes stage 2 and the nominal Keq
     c_sample = np.full(len(m_i), model.chain_damping(True) if config.known_damper_damping else 0.0)
-    # the rest of the chain's damping (the shafts' own, not design data) is a regressor of the
-    # ISG fit, kept where the data show it (|t| ≥ 2, tested once the rows settle); on our plant
-    # the damper is 0.99 of the chain's compliance and the rest is noise: fitted anyway, it moved
-    # the 15 drivetrains' damping-ratio error 4.4 -> 5.3 %
-    fit_rest = config.joint_chain_damping
+    # the rest of the chain's damping (the shafts' own, not design data) is a regressor of the ISG
+    # fit where the damper is not the whole chain (REST_COMPLIANCE) or its damping is not known
+    # (blind), kept where the data show it (|t| ≥ 2, tested once the rows settle)
+    fit_rest = config.joint_chain_damping and (
+        c_design == 0.0 or 1.0 - min(1.0, model.keq / model.damper_stiffness_stage2) > REST_COMPLIANCE)
 
     def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None, stats=None):
         nonlocal fit_rest
@@ -212,7 +219,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     if fit_rest:
         stats = {}
         fit_isg(m_e, ratio, rows_isg, chain, stats=stats)
-        if not abs(stats.get("rest_damping_t", 0.0)) >= 2.0:
+        if not abs(stats.get("rest_damping_t", 0.0)) >= REST_DAMPING_T:
             fit_rest = False
             u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, chain)
             if rejected is not None:
