@@ -11,17 +11,10 @@ from pathlib import Path
 import pytest
 
 from tools import analyze
+from tools.paper.foreign import informed_params
 
 FOREIGN = Path(__file__).resolve().parents[1].parent / "shared" / "foreign-sim"
 pytestmark = pytest.mark.skipif(not FOREIGN.is_dir(), reason=f"{FOREIGN} absent (the foreign-vehicle logs)")
-
-
-def informed_params(truth: dict) -> dict:
-    p6, s0 = truth["params_6dof"], truth["starts"][0]
-    return dict(keq=0.8 * s0["keq"], gear_ratio=s0["gear_ratio"], inertia_isg=0.8 * s0["inertia_isg"],
-                inertia_ice=0.8 * s0["inertia_ice"], backlash_angle=p6["theta_g"], damper_limit_angle=p6["theta_d"],
-                damper_stiffness_stage1=p6["K23_1"], damper_stiffness_stage2=p6["K23_2"],
-                damper_damping=p6["C23"], isg_damping=p6["Ce6"])
 
 
 def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, dict]:
