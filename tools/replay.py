@@ -1,0 +1,259 @@
+"""Replay one recording into the ECU's pipeline: the engine of tools.analyze.
+
+``Analyzer.run(source, chunks)`` feeds the log chunks (tools.logio) of one source after the other:
+with our DBC through ecu.service.EcuService itself, ticking on the log's clock; with another DBC,
+every role moved to one sample clock (ecu.resample) and fed to the pipeline as samples.  It keeps
+the starts, the aborted ones, the frame statistics and the warnings; tools.analyze turns them
+into its API results, its table and its JSON.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import Counter
+
+import numpy as np
+
+from dbc.errors import UsageError
+from tools.logio.units import INPUTS, REQUIRED, Extract
+from tools.plot import Recorder, aligned_truth, truth_of
+from tools.rig.replay_bus import ReplayBus
+
+TIMEOUT_CYCLES = 3.0
+# s: how far two senders' sample instants may be off what their timestamps say (a frame's latency,
+# queueing and transmission on a busy bus: 0.15-2 ms); with --estimate-timing the learning looks
+# for the engine speed's timing within it (ecu.analysis, AnalysisConfig.max_timing_s).  Off by
+# default: foreign-sim, 14 clean starts, mean Keq 3.74 -> 0.98 %, J_ISG 7.10 -> 3.28 %, i 0.14 ->
+# 0.05 % (the estimate 0.17-0.23 ms against the true 0.19-0.22); 14 noisy starts Keq 3.22 -> 5.00 %,
+# max 6.5 -> 18.4 % (the speed noise biases the estimate: up to 1.2 ms)
+MAX_TIMING_S = 2e-3
+# how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
+# the sender's period; a torque on the bus is the controller's value at the sample instant.
+# Our own DBC's IsgTorque is a mean (its comment): the contract path does not resample.
+DEFAULT_SAMPLING = {"engine_speed": "mean", "motor_speed": "mean", "motor_torque": "point"}
+
+
+def sampling_of(roles: dict, given: dict) -> dict:
+    """The sampling kind of each input role: --sampling, else "mean" for our contract's signals
+    (dbc/powertrain.dbc: speeds and IsgTorque are means over the cycle), else DEFAULT_SAMPLING."""
+    from ecu.resample import KINDS
+    from tools.logio.units import CONTRACT
+    out = {}
+    for r, kind in DEFAULT_SAMPLING.items():
+        role = roles.get(r)
+        ours = role is not None and CONTRACT[r] == (role.message.name, role.signal.name)
+        out[r] = given.get(r, "mean" if ours else kind)
+    for r, kind in given.items():
+        if r not in DEFAULT_SAMPLING:
+            raise UsageError(f"--sampling: {r!r} is not a sampled input role ({', '.join(DEFAULT_SAMPLING)})")
+        if kind not in KINDS:
+            raise UsageError(f"--sampling {r}={kind}: the kind must be one of {', '.join(KINDS)}")
+    return out
+
+
+def _period(ts) -> float | None:
+    d = np.diff(np.unique(ts))
+    return round(float(np.median(d)), 6) if d.size else None
+
+
+def _run_length(lost: np.ndarray) -> np.ndarray:
+    """Per sample: how many samples in a row up to and including it are lost (0 where present)."""
+    count = np.cumsum(lost)
+    return count - np.maximum.accumulate(np.where(~lost, count, 0))
+
+
+def _messages(chunk):
+    import can
+    from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
+    ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
+    for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
+        if math.isfinite(ts[i]):
+            yield can.Message(timestamp=ts[i], arbitration_id=ids[i], is_extended_id=ext[i],
+                              is_error_frame=kind == KIND_ERROR, is_remote_frame=kind == KIND_REMOTE,
+                              is_fd=kind == KIND_FD, dlc=dlc, data=chunk.payload(i), check=False)
+
+
+class Analyzer:
+    """Runs the ECU pipeline over the frames of one source after the other."""
+
+    def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02,
+                 sampling: dict | None = None, estimate_timing: bool = False):
+        self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
+        self.extract = Extract(db, roles, strict=contract)
+        self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
+        self.frames, self.ever_rx = Counter(), set()     # ever_rx: input messages the ECU accepted
+        self.sampling = sampling_of(roles, sampling or {})
+        self.estimate_timing = estimate_timing
+
+    def run(self, source: str, chunks, progress=lambda n: None) -> None:
+        self.source, first = source, len(self.pipe.reports)
+        if self.contract:
+            self._service(chunks, progress)
+        else:
+            for chunk in chunks:
+                self.extract.feed(chunk)
+                progress(len(chunk))
+        cols = {name: self.extract.take(name) for name in self.extract.msgs}
+        if not self.contract:
+            self._mapped(cols)
+        elif (period := _period(cols[self.roles["motor_torque"].message.name][0])) and \
+                abs(period / self.service.decoder.nominal_cycle_s - 1) > 0.25:
+            self.warnings.append(f"{source}: the input frames come every {1e3 * period:g} ms, the DBC's cycle "
+                                 f"time is {1e3 * self.service.decoder.nominal_cycle_s:g} ms: the ECU measured "
+                                 f"the cycle and used {1e3 * self.service.decoder.cycle_s:g} ms")
+        self._aborted(self.pipe.abort(self.pipe.last_t or 0.0, "the log ended during the start"))
+        truth = self.roles.get("damper_torque_true")
+        ts, vals = cols[truth.message.name] if truth else (None, {})
+        for report in self.pipe.reports[first:]:
+            window = report.window
+            true = aligned_truth(window, ts, vals[truth.name]) if truth else None
+            t = truth_of(window, true, self.pipe.analysis_config) if truth else None
+            self.starts.append((report, source, t, true))
+
+    def _emit(self, event: dict) -> None:
+        if event["event"] in ("start_aborted", "fault"):
+            (self.aborted if event["event"] == "start_aborted" else self.faults).append(
+                {k: v for k, v in event.items() if k != "event"} | {"source": self.source})
+
+    def _aborted(self, ev) -> None:
+        if ev is not None:
+            self._emit({"event": "start_aborted", "start_id": ev.start_id, "t": ev.t, "reason": ev.reason})
+
+    # ---- our DBC: ecu.service itself, ticking on the log's clock --------------------
+    def _service(self, chunks, progress) -> None:
+        from ecu.service import EcuService
+        bus = ReplayBus(record=False)        # recv() hands out the frames of the tick
+        svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
+        t0, k, idle = None, 0, 0
+        tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it
+        for chunk in chunks:
+            self.extract.feed(chunk)
+            for msg in _messages(chunk):
+                t0 = msg.timestamp if t0 is None else t0
+                while msg.timestamp > tick(k):
+                    idle = 0 if bus else idle + 1
+                    svc.tick(tick(k))
+                    k += 1
+                    if idle >= 4:                # a quiet bus: the timeout state has settled
+                        k = max(k, math.floor((msg.timestamp - t0) / self.tick_s - 0.5))
+                bus.append(msg)
+            progress(len(chunk))
+        if t0 is not None:
+            svc.tick(tick(k))
+        self.ever_rx |= {name for name, t in svc.decoder.last_rx.items() if t is not None}
+        summary = svc.decoder.summary()
+        self.frames.update({f"rejected:{r}": n for r, n in summary.pop("rejected").items()})
+        self.frames.update({k: v for k, v in summary.items() if k not in ("read", "rejected_total")})
+
+    # ---- another DBC: every role moved to one sample clock (ecu.resample) -------------
+    def _mapped(self, cols) -> None:
+        """Each role's message has its own sample clock (period, phase, latency); the roles are
+        moved to the clock of the slowest required message (ties: engine_speed's) as interval
+        means (ecu.resample: a speed is a mean over its period, a torque a value at its sample
+        instant unless --sampling says otherwise).  A target interval that a role's frames do not
+        cover (a lost frame) is a lost sample of that channel; more than TIMEOUT_CYCLES in a row
+        is an input timeout, as in the ECU (a running start is aborted, the estimate restarts)."""
+        from ecu.sample import Sample
+        from ecu.resample import fit_grid, hold_to_clock, to_clock
+        roles, pipe = self.roles, self.pipe
+        grids = {}
+        for name, (ts, _) in cols.items():
+            if ts.size >= 2 and np.any(np.diff(ts) > 0):
+                grids[name] = fit_grid(ts)
+        if not all(roles[r].message.name in grids for r in REQUIRED):
+            return
+        need = [roles[r].message.name for r in REQUIRED]
+        clock = max(need, key=lambda n: (round(grids[n].period, 6), n == roles["engine_speed"].message.name))
+        ref = grids[clock]
+        cycle = round(ref.period, 6)
+        self.clock = (clock, cycle)
+        pipe.set_input_cycle(cycle)
+        if self.estimate_timing and roles["engine_speed"].message.name != roles["motor_speed"].message.name:
+            # two senders: their relative timing is known only to the latency spread of the bus
+            spread = math.hypot(*(grids[roles[r].message.name].jitter_s for r in ("engine_speed", "motor_speed")))
+            pipe.analysis_config = dataclasses.replace(pipe.analysis_config, max_timing_s=MAX_TIMING_S,
+                                                       timing_prior_s=max(spread / 2, 1e-5))
+        target = ref.t0 + ref.period * np.arange(ref.seq[0], ref.seq[-1] + 1)
+        for name in sorted(set(need) - {clock}):
+            if grids[name].period < ref.period / 1.5:
+                self.warnings.append(f"{name} ({1e3 * grids[name].period:.3g} ms) is averaged to the sample clock "
+                                     f"of {clock} ({1e3 * ref.period:.3g} ms)")
+        series = {}
+        for r in (x for x in INPUTS if x in roles):
+            name = roles[r].message.name
+            g, vals = grids.get(name), cols[name][1][r]
+            if g is None:
+                series[r] = np.full(target.size, np.nan)
+            elif r == "fuel_injection":
+                series[r] = hold_to_clock(g, vals, target, TIMEOUT_CYCLES * g.period)
+            else:
+                series[r] = to_clock(g, vals, self.sampling[r], target, ref.period)
+        engine = series["engine_speed"]
+        isg = np.where(np.isfinite(series["motor_torque"]), series["motor_speed"], np.nan)
+        lost_e, lost_i = ~np.isfinite(engine), ~np.isfinite(isg)
+        late_e, late_i = _run_length(lost_e) > TIMEOUT_CYCLES, _run_length(lost_i) > TIMEOUT_CYCLES
+        prev, restart, timed_out = None, True, set()
+        for k, tk in enumerate(target.tolist()):
+            late = {roles["engine_speed"].message.name} if late_e[k] else set()
+            late |= {roles["motor_speed"].message.name} if late_i[k] else set()
+            for name in sorted(late - timed_out):
+                self._aborted(pipe.abort(pipe.last_t or 0.0, f"{name} timeout"))
+            timed_out = late
+            if late:
+                pipe.reset_estimator()
+                restart = True
+                continue
+            if lost_e[k] and lost_i[k]:
+                continue
+            n = 1 if restart or prev is None else k - prev
+            prev, restart = k, False
+            fuel = series.get("fuel_injection")
+            fuel = None if fuel is None or not math.isfinite(fuel[k]) else bool(fuel[k])
+            torque = float(series["motor_torque"][k]) if not lost_i[k] else math.nan
+            for ev in pipe.feed(Sample(tk, n * cycle, float(engine[k]), float(isg[k]), torque, fuel, k)):
+                if type(ev).__name__ == "StartAborted":
+                    self._aborted(ev)
+
+    # ---- results ---------------------------------------------------------------------
+    def why_no_start(self, counts) -> str:
+        """One line: why the log gave no complete start."""
+        p, c = self.pipe, self.pipe.start_config
+        if not counts["read"]:
+            return "no CAN frames in the input"
+        if not counts["data"]:
+            return "no classic data frames in the input (only error, remote or CAN FD frames)"
+        missing = [f"{r} ({self.roles[r].ref}, ID 0x{self.roles[r].message.frame_id:X})" for r in INPUTS
+                   if r in self.roles and not self.extract.seen[self.roles[r].message.name]]
+        if missing:
+            return "no frame in the log for " + ", ".join(missing)
+        if not p.samples:
+            rejected = self.frame_counts(counts)["rejected_by_reason"]
+            rejected = ", ".join(f"{k} {v}" for k, v in rejected.items()) or "none"
+            ok = (lambda n: n in self.ever_rx) if self.contract else (lambda n: self.extract.good[n] > 0)
+            never = sorted(n for n, (_, _, rs) in self.extract.msgs.items()
+                           if not ok(n) and {r.name for r in rs} & set(INPUTS))
+            return ("no usable input sample: " + (f"no {' or '.join(never)} frame passed the checks" if never
+                    else "the input streams never lined up in time") + f" (rejected frames: {rejected})")
+        if self.aborted:
+            return "; ".join(f"start {a['start_id']} aborted at t = {a['t']:.3f} s: {a['reason']}"
+                             for a in self.aborted)
+        if p.rpm[1] <= c.crank_speed_rpm:
+            return f"the engine never started: engine speed stayed at or below {p.rpm[1]:.0f} rpm"
+        if not p.armed:
+            return (f"the engine was never at rest (below {c.rest_speed_rpm:g} rpm for "
+                    f"{c.rest_hold_s:g} s; speed {p.rpm[0]:.0f} … {p.rpm[1]:.0f} rpm)")
+        return (f"the ISG torque never exceeded {c.crank_torque_nm:g} N·m while the engine "
+                f"turned from rest (max |torque| {p.torque:.1f} N·m, speed up to {p.rpm[1]:.0f} rpm)")
+
+    def frame_counts(self, counts) -> dict:
+        """The frame statistics of the JSON: the log's, then the ECU decoder's or Extract's."""
+        ex = self.extract.stats
+        f = self.frames if self.contract else Counter(
+            {"accepted": ex["decoded"], "ignored": ex["ignored"], "rejected:unknown_id": ex["unknown_id"],
+             **{f"rejected:{k}": ex[k] for k in ("dlc", "decode", "range") if ex[k]}})
+        apart = ("error_frame", "remote_frame", "fd_frame", "unknown_id")     # counted on their own
+        by_reason = {k[9:]: v for k, v in f.items() if k.startswith("rejected:") and k[9:] not in apart}
+        return {**counts, "decoded": f["accepted"], "rejected": sum(by_reason.values()),
+                "rejected_by_reason": by_reason, "unknown_id": f["rejected:unknown_id"], "ignored": f["ignored"],
+                "samples": self.pipe.samples, "no_timestamp": ex["no_timestamp"],
+                **({k: f[k] for k in ("unpaired", "lost_frames")} if self.contract else {})}
