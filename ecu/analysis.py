@@ -172,17 +172,17 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     fit_rest = config.joint_chain_damping and (
         c_design == 0.0 or 1.0 - min(1.0, model.keq / model.damper_stiffness_stage2) > REST_COMPLIANCE)
 
-    def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None, stats=None):
-        nonlocal fit_rest
+    def fit_isg(engine_speed, ratio, rows, chain, lost_sigma=None, stats=None, timing=False):
         """The ISG-side fit on T_ISG + C·θ̇/i − δ·ω_ISG (θ̇ = ω_ICE − ω_ISG/i with this pass's i,
-        known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None)."""
+        known to ~0.01 % after pass 1): (u_fit, (θ, σ, condition), rows used, rejection or None);
+        `stats` and `timing` as fit_isg_side's stats and engine_timing."""
         u_fit = u + (c_sample / ratio) * (engine_speed - m_i / ratio) - d_known * m_i
         (th, std, cond), n_isg = fit_isg_side(ts, engine_speed, m_i, u_fit, rows & (has_both if config.fit_damping else True),
                                               damping=config.fit_damping, sample_weight=chain[0],
                                               sample_torque=chain[1],
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma,
                                               chain_damping_ratio=ratio if fit_rest else None,
-                                              stats=stats)
+                                              stats=stats, engine_timing=timing)
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
             rejected = LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"
@@ -215,7 +215,6 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
             return rejected
         j_isg, alpha, beta = th[0], th[1], th[2]
         ratio, keq_est = alpha / beta, alpha * alpha / beta
-    timing = None
     if fit_rest:
         stats = {}
         fit_isg(m_e, ratio, rows_isg, chain, stats=stats)
@@ -230,10 +229,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         # engine_timing), with the timestamps' own say (0) and its σ (the senders' latency spread)
         # as the prior; the speeds are then moved by it (shift_means) for everything after
         stats = {}
-        (th_t, _, _), _ = fit_isg_side(ts, m_e, m_i, u + (c_sample / ratio) * (m_e - m_i / ratio) - d_known * m_i,
-                                       rows_isg, sample_weight=chain[0], sample_torque=chain[1], lost=lost_e,
-                                       lost_isg=lost_i, chain_damping_ratio=ratio if fit_rest else None,
-                                       stats=stats, engine_timing=True)
+        fit_isg(m_e, ratio, rows_isg, chain, stats=stats, timing=True)
         tau, sigma = stats.get("timing_s", math.nan), stats.get("timing_sigma_s", math.inf)
         prior = config.timing_prior_s
         if math.isfinite(tau) and math.isfinite(sigma) and abs(tau) <= config.max_timing_s:
@@ -257,7 +253,6 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
                 std = {k: math.hypot(v, half[k]) if k in half else v for k, v in std.items()}
             else:
                 std = {k: math.inf for k in std}
-            timing = (tau, sigma_post)
     lo, hi = config.engine_rows_rpm
     rpm = m_e * 60 / (2 * math.pi)
     # unfired rows; the compression harmonics are functions of the (known) crank angle, so they

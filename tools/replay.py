@@ -23,9 +23,9 @@ TIMEOUT_CYCLES = 3.0
 # s: how far two senders' sample instants may be off what their timestamps say (a frame's latency,
 # queueing and transmission on a busy bus: 0.15-2 ms); with --estimate-timing the learning looks
 # for the engine speed's timing within it (ecu.analysis, AnalysisConfig.max_timing_s).  Off by
-# default: foreign-sim, 14 clean starts, mean Keq 3.74 -> 0.98 %, J_ISG 7.10 -> 3.28 %, i 0.14 ->
-# 0.05 % (the estimate 0.17-0.23 ms against the true 0.19-0.22); 14 noisy starts Keq 3.22 -> 5.00 %,
-# max 6.5 -> 18.4 % (the speed noise biases the estimate: up to 1.2 ms)
+# default: foreign-sim, 14 clean starts, mean Keq 3.85 -> 1.11 %, J_ISG 7.29 -> 3.41 %, i 0.14 ->
+# 0.05 % (the estimate 0.15-0.23 ms against the true 0.19-0.22); 14 noisy starts Keq 3.11 -> 4.98 %,
+# max 6.6 -> 17.8 % (the speed noise biases the estimate: up to 1.2 ms)
 MAX_TIMING_S = 2e-3
 # how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
 # the sender's period; a torque on the bus is the controller's value at the sample instant.

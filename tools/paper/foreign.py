@@ -43,7 +43,7 @@ KNOWN = (
     "on the two-stage drivetrains, 0.6-0.9 % on the 2-DOF-like ones.",
     "- **Timing between the two senders**: the EMS frames reach the log ~0.2 ms later after their sample "
     "than the MCU's, which the timestamps cannot tell; 0.3 ms moves Keq by ~12 % on a 15 Hz drivetrain. "
-    "`--estimate-timing` fits it: on the clean logs Keq 3.74 → 0.98 %, J_ISG 7.10 → 3.28 %, i 0.14 → 0.05 % "
+    "`--estimate-timing` fits it: on the clean logs Keq 3.85 → 1.11 %, J_ISG 7.29 → 3.41 %, i 0.14 → 0.05 % "
     "(estimates 0.15-0.23 ms against 0.19-0.22); on the noisy logs the white speed noise, integrated into "
     "the angles, biases the estimate (up to 1.2 ms), so it is off by default.",
     "- **White speed noise** (0.2-1.0 rad/s per sample): its integral, the angle, random-walks, an "
