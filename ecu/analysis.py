@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import cwt
+from .kernels import support_rows
 from .learning import (LearningBounds, LearningResult, fit_chain_damping, fit_engine_side, fit_isg_side,
                        shift_means, two_dof_mode)
 from .model import DrivetrainModel
@@ -124,11 +125,6 @@ def _block_any(x: np.ndarray, d: int) -> np.ndarray:
     return x[:n].reshape(-1, d).any(axis=1)
 
 
-def _rows(mask: np.ndarray) -> np.ndarray:
-    """Kernel rows k = 1…n−2 where samples k−1, k, k+1 all are in mask (the kernel's support)."""
-    return mask[:-2] & mask[1:-1] & mask[2:]
-
-
 REST_DAMPING_T = 2.0         # |t| of the chain's fitted rest damping below which it is dropped
 # the chain's compliance outside the damper (1 − Keq/K2, design data) above which the other shafts'
 # damping is looked for: an element with a share s of the compliance damps the chain by C·s², so
@@ -203,7 +199,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         share2, share1 = min(1.0, keq_est / k2) ** 2, min(1.0, rho * keq_est / k1) ** 2
         c_sample = c_design * np.where(stage2, share2, share1)
         chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
-        rows_isg = _rows(unfired & (load > config.loaded_min_nm))
+        rows_isg = support_rows(unfired & (load > config.loaded_min_nm))
         if previous is not None and np.array_equal(rows_isg, previous[0]) and np.array_equal(stage2, previous[1]):
             break
         previous = rows_isg, stage2
@@ -258,7 +254,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # unfired rows; the compression harmonics are functions of the (known) crank angle, so they
     # need no Nyquist limit (the kernel's sinc² attenuation is modelled), but each order costs two
     # unknowns: use the most orders the rows support (50 Hz: 11 rows → orders 2 and 4)
-    rows_ice = _rows(unfired & (rpm > lo) & (rpm < hi))
+    rows_ice = support_rows(unfired & (rpm > lo) & (rpm < hi))
     orders = tuple(config.compression_orders)
     # each lost engine speed costs the rows it touches one unknown, each lost ISG sample two: the
     # rows without a loss count, the touched ones as far as they outnumber their unknowns

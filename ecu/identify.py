@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .eskf import Eskf, EskfTuning
+from .kernels import support_rows
 from .learning import fit_isg_side
 from .model import DrivetrainModel, ModelError
 
@@ -45,10 +46,6 @@ class Identified:
     assumptions: tuple[str, ...] = ASSUMED
     gear_ratio_from_speeds: float = math.nan
     details: dict = field(default_factory=dict)
-
-
-def _rows(mask: np.ndarray) -> np.ndarray:
-    return mask[:-2] & mask[1:-1] & mask[2:]
 
 
 MAX_TWIST_RAD = 1.0   # no chain twists by more than this (a start's is ~0.1-0.6 rad)
@@ -89,7 +86,7 @@ def identify(window, rest_speed: float = 3.0) -> Identified:
     if why is not None:
         return Identified(None, f"the gear ratio cannot be identified: {why}", gear_ratio_from_speeds=i0)
     turning = ~fired & (m_e > rest_speed) & ~lost_e & ~lost_i
-    rows = _rows(turning)
+    rows = support_rows(turning)
     if rows.sum() < 12:
         return Identified(None, f"too few unfired samples with the engine turning ({int(rows.sum())}) to "
                                 "identify the chain", gear_ratio_from_speeds=i0)

@@ -30,3 +30,9 @@ def sinc2(x):
     nz = np.abs(x) > 1e-9
     out[nz] = (np.sin(x[nz]) / x[nz]) ** 2
     return out
+
+
+def support_rows(mask: np.ndarray) -> np.ndarray:
+    """Kernel rows k = 1…n−2 where samples k−1, k, k+1 all are in mask (the kernel's support)."""
+    mask = np.asarray(mask, bool)
+    return mask[:-2] & mask[1:-1] & mask[2:]

@@ -26,7 +26,6 @@ sender, never early): the sample instant plus the sender's shortest latency.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,12 +115,18 @@ def to_clock(grid: Grid, values, kind: str, target: np.ndarray, target_period: f
     return out
 
 
+def latest_at(instants, values, target, max_age: float) -> np.ndarray:
+    """At each target instant the latest value stamped at or before it (instants ascending), NaN
+    where there is none or it is older than max_age s."""
+    inst, v, target = (np.asarray(a, float) for a in (instants, values, target))
+    if not inst.size:
+        return np.full(target.size, np.nan)
+    idx = np.searchsorted(inst, target, "right") - 1
+    j = np.clip(idx, 0, inst.size - 1)
+    return np.where((idx >= 0) & (target - inst[j] <= max_age), v[j], np.nan)
+
+
 def hold_to_clock(grid: Grid, values, target: np.ndarray, max_age: float) -> np.ndarray:
     """A state signal (a flag, an enum) on the target clock: the latest sample at or before each
     target instant, NaN where it is older than max_age s."""
-    v = np.asarray(values, float)
-    inst = grid.instants
-    idx = np.searchsorted(inst, target, "right") - 1
-    j = np.clip(idx, 0, max(inst.size - 1, 0))
-    age = np.where(idx >= 0, target - inst[j], math.inf)
-    return np.where(age <= max_age, v[j], np.nan)
+    return latest_at(grid.instants, values, target, max_age)

@@ -48,15 +48,9 @@ def _resonance(x, fs, config):
 def aligned_truth(window, ts, values):
     """True torque at each window sample: the latest finite value stamped at or before the
     sample (NaN where there is none within 3 cycles)."""
+    from ecu.resample import latest_at
     good = np.isfinite(values)
-    ts, values = ts[good], values[good]
-    t, cycle = window.t, window.ts
-    idx = np.searchsorted(ts, t, "right") - 1
-    j = np.clip(idx, 0, max(ts.size - 1, 0))
-    if not ts.size:
-        return np.full(t.size, np.nan)
-    ok = (idx >= 0) & (t - ts[j] <= 3 * cycle + 1e-9)
-    return np.where(ok, values[j], np.nan)
+    return latest_at(ts[good], values[good], window.t, 3 * window.ts + 1e-9)
 
 
 def truth_of(window, true, config) -> dict | None:
