@@ -12,8 +12,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import cwt
+from .identify import gear_ratio_from_speeds
 from .kernels import support_rows
-from .learning import (LearningBounds, LearningResult, fit_chain_damping, fit_engine_side, fit_isg_side,
+from .learning import (LearningBounds, LearningResult, lstsq, fit_chain_damping, fit_engine_side, fit_isg_side,
                        shift_means, two_dof_mode)
 from .model import DrivetrainModel
 
@@ -72,6 +73,13 @@ class AnalysisConfig:
     # for (0: the two are sampled at the same instants, as our contract's frames are)
     max_timing_s: float = 0.0
     timing_prior_s: float = 0.0       # σ of the timestamps' timing, s (the senders' latency spread)
+    # i from the speeds (the angles both shafts turned while fired, kinematic_ratio), held in the
+    # ISG fit, instead of i = α/β from the dynamics.  For two senders (tools.replay sets it): their
+    # relative timing biases α/β, on the foreign simulator's 28 starts i was 0.17 % off on average
+    # (max 0.66), the speeds' ratio 0.03 % (max 0.15).  Not for one sender: on our plant α/β is
+    # 0.002 % off, while the fired window's twist crosses the damper's kink and the backlash and
+    # its short loaded stretch gives i 0.09 % off (15 drivetrains: Keq 0.48 -> 1.42 %)
+    kinematic_gear_ratio: bool = False
 
 
 @dataclass(frozen=True)
@@ -135,6 +143,47 @@ REST_COMPLIANCE = 0.1
 MAX_CORRECTION_SIGMA = 0.5   # rad/s: about the ESKF fill's own error for a lost engine speed (0.6)
 
 
+# the gear's flank is known where the shaft torque exceeds this share of the window's largest:
+# near zero torque the teeth may float in the backlash gap, the angles then differ by up to 2·θg
+FLANK_LOAD_SHARE = 0.1
+
+
+def kinematic_ratio(m_e, m_i, u, fired, lost, ts: float, inertia_isg: float, gear_ratio: float,
+                    backlash: bool = True):
+    """(i, σ_i): the gear ratio from the angles the two shafts turned while fired, or (None, None)
+    where the speeds do not give one (ecu.identify.gear_ratio_from_speeds: a ratio that is not
+    constant; fewer than 20 usable samples).
+
+    The angles differ by the chain's twist, a_I = i·(a_E − θ) + c, and a fired window of ~0.6 s
+    starts under the crank's load: its twist changes by ~0.1 rad over ~50 rad turned (0.2-0.4 %
+    of i on the foreign simulator's starts).  The twist is the shaft torque over Keq plus the
+    backlash flank's offset, and the shaft torque is T_shf = i·(J_ISG·ω̇_ISG − T_ISG), so a_I is
+    regressed on a_E, T_ISG, ω̇_ISG and one offset per flank (the twist's coefficients free: the
+    model's J_ISG and i only say which flank is loaded); with `backlash` only over the samples
+    whose |T_shf| is above FLANK_LOAD_SHARE of the window's largest.  i is a_E's coefficient, σ_i
+    its standard error."""
+    _, why = gear_ratio_from_speeds(m_e, m_i, fired, lost, ts)
+    lost = np.asarray(lost, bool)
+    dm_i = np.r_[0.0, (m_i[2:] - m_i[:-2]) / (2 * ts), 0.0]
+    shaft = gear_ratio * (inertia_isg * dm_i - u)
+    shaft = np.convolve(shaft, np.ones(3) / 3, mode="same")      # the flank, not the rattle
+    ok = np.asarray(fired, bool) & ~lost & (np.asarray(m_e) > 0)
+    ok[0] = ok[-1] = False                  # ω̇ needs both neighbours
+    ok[1:-1] &= ~lost[:-2] & ~lost[2:]
+    peak = float(np.max(np.abs(shaft[1:-1]))) if len(shaft) > 2 else 0.0
+    if backlash:
+        ok &= np.abs(shaft) > FLANK_LOAD_SHARE * peak
+    if why is not None or ok.sum() < 20:
+        return None, None
+    a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
+    flanks = [f for f in (shaft > 0, shaft < 0) if f[ok].any()]
+    x = np.column_stack([a_e, u, dm_i] + [f.astype(float) for f in flanks])[ok]
+    g, cov, _ = lstsq(x, a_i[ok])
+    if not (np.isfinite(g[0]) and g[0] > 0 and np.isfinite(cov[0, 0])):
+        return None, None
+    return float(g[0]), float(math.sqrt(max(cov[0, 0], 0.0)))
+
+
 def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:
     bounds = config.bounds
     d = max(1, round(config.learn_interval_s / window.ts))
@@ -157,6 +206,12 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
     # stages settle.
     dm_i = np.gradient(m_i, ts)
     j_isg, ratio, keq_est = model.inertia_isg, model.gear_ratio, model.keq
+    ratio_fixed = ratio_sigma = None
+    if config.kinematic_gear_ratio:
+        ratio_fixed, ratio_sigma = kinematic_ratio(m_e, m_i, u, fired, lost_e | lost_i, ts,
+                                                    model.inertia_isg, model.gear_ratio,
+                                                    backlash=model.backlash_angle > 0)
+        ratio = ratio_fixed if ratio_fixed is not None else ratio
     c_design = model.damper_damping if config.known_damper_damping else 0.0
     d_known = model.isg_damping if config.known_isg_damping else 0.0
     # the damper's C on the chain's twist rate, per sample: C·(Keq_s/K_s)² by its stage
@@ -178,7 +233,9 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
                                               sample_torque=chain[1],
                                               lost=lost_e, lost_isg=lost_i, lost_sigma=lost_sigma,
                                               chain_damping_ratio=ratio if fit_rest else None,
-                                              stats=stats, engine_timing=timing)
+                                              stats=stats, engine_timing=timing, gear_ratio=ratio_fixed)
+        if ratio_fixed is not None:
+            std["gear_ratio"] = ratio_sigma
         rejected = None
         if not (th[1] > 0 and th[2] > 0 and th[0] > 0):
             rejected = LearningResult(False, "non-positive ISG-side estimate (J_ISG %.3g, α %.3g, β %.3g)"

@@ -81,7 +81,7 @@ class LearningBounds:
 MIN_DOF = 3     # rows beyond the unknowns below which a fit's σ is not estimated (reported inf)
 
 
-def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
+def lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
     """Column-scaled least squares: (θ, covariance of θ, condition number of the scaled X).
 
     adjacent[q] (rows that are sums of adjacent samples' rows, row_operator): rows q and q+1
@@ -132,7 +132,7 @@ def _lstsq(x: np.ndarray, y: np.ndarray, adjacent: np.ndarray | None = None):
 class RowOperator:
     """Map a per-row array (n or n×p) to the regression's rows: the selected rows, or with `pairs`
     the sums of adjacent selected rows (r, r+1); `adjacent` says which result rows share a
-    sample (for _lstsq's covariance), None for plain rows."""
+    sample (for lstsq's covariance), None for plain rows."""
 
     def __init__(self, sel, pairs: bool):
         self.sel = np.asarray(sel, bool)
@@ -192,7 +192,7 @@ def _isg_rows(ts, m_e, m_i, u, sel, sample_weight=None, sample_torque=None):
 def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damping: bool = False,
                  sample_weight=None, sample_torque=None, lost=None, lost_isg=None, iterations: int = 4,
                  lost_sigma=None, chain_damping_ratio: float | None = None, stats: dict | None = None,
-                 engine_timing: bool = False):
+                 engine_timing: bool = False, gear_ratio: float | None = None):
     """LS of the ISG-side equation (see module doc).  Speeds rad/s, torque N·m, ts s.
 
     rows_mask[k] (k = 1…n−2 of the samples) selects the rows.  Returns ((J_ISG, α, β, c, γ, δ),
@@ -204,13 +204,17 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     estimate's σ) through pseudo-rows.  lost_isg[j]: the ISG speed and torque at j are estimates;
     their errors are unknowns tied to the rows around j (lost_isg_columns; iterated, since their
     coefficients hold J_ISG and β).
+    gear_ratio: i known (the speeds' kinematic ratio, ecu.identify.gear_ratio_from_speeds), so
+    β = α/i and one twist regressor Ā_E − Ā_I/i replaces the two angles; the results keep the
+    free layout (β's σ follows α's; i's standard error is 0 here, the caller's estimate holds it).
     """
     m_e, m_i, u = (np.asarray(v, float) for v in (engine_speed, isg_speed, isg_torque))
     sel = np.asarray(rows_mask, bool)
+    fixed = gear_ratio is not None and math.isfinite(gear_ratio) and gear_ratio > 0
     # the differenced speed (the noisy term) is the dependent variable, so speed noise does not
     # bias the estimate (errors-in-variables): ω̇_ISG = (ū + α·Ā_E − β·Ā_I + c + γ·m̄_E − δ·m̄_I)/J_ISG.
     dm_i, u_bar, angle_e, angle_i, w, blocks = _isg_rows(ts, m_e, m_i, u, sel, sample_weight, sample_torque)
-    cols = [u_bar, angle_e, -angle_i]
+    cols = [u_bar, angle_e - angle_i / gear_ratio] if fixed else [u_bar, angle_e, -angle_i]
     if damping:
         cols += [0.5 * (m_e[1:-1] + m_e[2:]), -0.5 * (m_i[1:-1] + m_i[2:])]
     elif chain_damping_ratio is not None:
@@ -233,7 +237,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     steps = [st for st in steps if any(st[2] is c for c in step_cols)]
     x = np.column_stack([base] + step_cols) if step_cols else base
     y = rows(dm_i)
-    g, cov, cond = _lstsq(rows(x), y)
+    g, cov, cond = lstsq(rows(x), y)
     final = [rows(x), y]                      # the last solve's design and target (stats)
     prior = None
     if lost_sigma is not None and steps and np.all(np.isfinite(g[:3])):
@@ -255,23 +259,33 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         xs = rows(np.column_stack([x] + extra))
         if prior is None:
             final[:] = [xs, y]
-            return _lstsq(xs, y)
+            return lstsq(xs, y)
         pr = np.zeros((len(prior), xs.shape[1]))
         pr[:, :x.shape[1]] = prior
         final[:] = [np.vstack([xs, pr]), np.r_[y, np.zeros(len(pr))]]
-        return _lstsq(*final)
+        return lstsq(*final)
 
     if prior is not None:
         g, cov, cond = solve([])
 
     if lost_isg is not None and np.any(lost_isg) and np.all(np.isfinite(g[:3])):
         for _ in range(iterations):
-            extra = independent_columns(x, lost_isg_columns(np.asarray(lost_isg, bool), sel, ts, g[0], g[2], w), rows)
+            extra = independent_columns(x, lost_isg_columns(np.asarray(lost_isg, bool), sel, ts, g[0],
+                                                                 g[1] / gear_ratio if fixed else g[2], w), rows)
             g_new, cov, cond = solve(extra)
             done = np.allclose(g_new[:3], g[:3], rtol=1e-6)
             g = g_new
             if done:
                 break
+    if stats is not None:      # the residual of the last solve (ω̇_ISG rows, (rad/s²)²) and its dof
+        resid = final[1] - final[0] @ g
+        stats.update(rss=float(resid @ resid), dof=len(resid) - final[0].shape[1])
+    if fixed:
+        # back to the free layout (J⁻¹, α, β, …): β = α/i, its covariance through the same map
+        jac = np.insert(np.eye(len(g)), 2, 0.0, axis=0)
+        jac[2, 1] = 1.0 / gear_ratio
+        g, cov = jac @ g, jac @ cov @ jac.T
+        cols.insert(2, None)
     j = 1.0 / g[0]
     gamma, delta = (g[3] * j, g[4] * j) if damping else ((g[3] * j, 0.0) if chain_damping_ratio is not None
                                                          else (0.0, 0.0))
@@ -283,9 +297,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         "keq": _std(np.r_[-keq / g[0], 2 * keq / g[1], -keq / g[2], z], cov),
         "gear_ratio": _std(np.r_[0.0, 1.0 / g[2], -g[1] / g[2] ** 2, z], cov),
     }
-    if stats is not None:      # the residual of the last solve (ω̇_ISG rows, (rad/s²)²) and its dof
-        resid = final[1] - final[0] @ g
-        stats.update(rss=float(resid @ resid), dof=len(resid) - final[0].shape[1])
+    if stats is not None:
         if chain_damping_ratio is not None and not damping:
             z = np.zeros(len(g))
             z[3] = 1.0
@@ -330,7 +342,7 @@ def fit_chain_damping(ts: float, engine_speed, isg_speed, isg_torque, theta, row
     twist_rate = 0.5 * (m_e[1:-1] + m_e[2:]) - 0.5 * (m_i[1:-1] + m_i[2:]) / i
     x = np.column_stack([twist_rate, blocks])
     rows = row_operator(sel)
-    g, _, _ = _lstsq(rows(x), rows(resid))
+    g, _, _ = lstsq(rows(x), rows(resid))
     return float(g[0] * i)
 
 
@@ -372,7 +384,7 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
         touched[max(j - 3, 0):min(j + 1, n)] = True
     clean_rows = sel & ~touched
     first = row_operator(clean_rows, pairs=True)
-    theta, cov, cond = _lstsq(first(x), first(y), first.adjacent)
+    theta, cov, cond = lstsq(first(x), first(y), first.adjacent)
     delta = np.zeros(len(m_e))
     sigma = np.full(len(m_e), math.inf)
     near_e = [j for j in np.flatnonzero(lost_e) if sel[max(j - 2, 0):min(j, n)].any()]
@@ -396,7 +408,7 @@ def fit_engine_side(ts: float, engine_speed, isg_speed, isg_torque, inertia_isg,
             extra += [i * inertia_isg * difference_rows(j, len(m_e)) / ts, -i * torque_rows(j, len(m_e))]
         kept = independent_columns(x, extra, rows)
         keep = [any(c is k for k in kept) for c in extra]
-        full, cov, cond = _lstsq(rows(np.column_stack([x] + kept)), rows(y), rows.adjacent)
+        full, cov, cond = lstsq(rows(np.column_stack([x] + kept)), rows(y), rows.adjacent)
         if not np.all(np.isfinite(full[:p])):
             break
         done = np.allclose(full[:p], theta, rtol=1e-6)

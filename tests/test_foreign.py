@@ -30,36 +30,37 @@ def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, di
     return truth, json.loads(out.read_text())
 
 
-# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE).  J_ISG is the
-# inertia the ISG's speed sees, which leaves out the part of J3 that moves with the engine (J3
+# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE), by default: two
+# senders, so the engine speed's timing is fitted (the simulator's EMS frames leave 0.2 ms later
+# after their sample than the MCU's) and i comes from the speeds' ratio (tools.replay).  J_ISG is
+# the inertia the ISG's speed sees, which leaves out the part of J3 that moves with the engine (J3
 # sits between the damper and a soft shaft; the eq.-6 reduction lumps it on the ISG side): the
-# simulator's own 1 kHz torques give −5.2 / −5.7 % for these two, the learning −8.6 / −9.5 %.
+# simulator's own 1 kHz torques give −4.6 / −6.6 % for these two.
 MEASURED = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.04, 2.92, 0.10, 8.62, 1.85),   # engine 10 ms, motor 5 ms
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.27, 3.60, 0.10, 9.54, 4.02),   # both 10 ms
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),   # engine 10 ms, motor 5 ms
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.32, 0.98, 0.00, 4.33, 2.14),   # both 10 ms
 }
 
 
-# --estimate-timing (the engine speed's timing fitted: the simulator's EMS frames leave 0.2 ms
-# later after their sample than the MCU's): measured at the commit that added it
-MEASURED_TIMING = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.34, 1.15, 0.00, 4.14, 2.36),
+# --no-estimate-timing: the timestamps taken as the sample instants
+MEASURED_NO_TIMING = {
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.04, 2.92, 0.10, 8.62, 1.85),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.20, 9.81, 0.00, 3.27, 11.27),
 }
 
 
 # blind: the log, the DBC and the mapping only (ecu.identify, then the learning), measured
 MEASURED_BLIND = {
-    "simA05_case05_f16p80_1start_clean": (0.19, 0.01, 1.98, 0.08, 7.62, 0.80),
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.17, 2.89, 0.09, 8.72, 3.05),
+    "simA05_case05_f16p80_1start_clean": (0.19, 0.26, 1.62, 0.00, 3.80, 3.56),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.29, 0.89, 0.01, 4.42, 1.92),
 }
-CASES = ([(n, "informed") for n in sorted(MEASURED)] + [(n, "timing") for n in sorted(MEASURED_TIMING)]
+CASES = ([(n, "informed") for n in sorted(MEASURED)] + [(n, "no-timing") for n in sorted(MEASURED_NO_TIMING)]
          + [(n, "blind") for n in sorted(MEASURED_BLIND)])
 
 
 @pytest.mark.parametrize("name,mode", CASES)
 def test_learning_on_a_foreign_drivetrain(name, mode, tmp_path):
-    truth, res = run(name, tmp_path, *(["--estimate-timing"] if mode == "timing" else []), blind=mode == "blind")
+    truth, res = run(name, tmp_path, *(["--no-estimate-timing"] if mode == "no-timing" else []), blind=mode == "blind")
     (start,), (true,) = res["starts"], truth["starts"]
     assert start["params_accepted"], start["reasons"]
     got = {"resonance": start["resonance_frequency_hz"] / true["f_res_true_torque_cwt"],
@@ -68,7 +69,7 @@ def test_learning_on_a_foreign_drivetrain(name, mode, tmp_path):
            "inertia_isg": start["inertia_isg"] / true["inertia_isg"],
            "inertia_ice": start["inertia_ice"] / true["inertia_ice"]}
     assert start["model_source"] == ("identified" if mode == "blind" else "nominal")
-    table = {"informed": MEASURED, "timing": MEASURED_TIMING, "blind": MEASURED_BLIND}[mode]
+    table = {"informed": MEASURED, "no-timing": MEASURED_NO_TIMING, "blind": MEASURED_BLIND}[mode]
     for (key, ratio), measured in zip(got.items(), table[name]):
         assert abs(ratio - 1) * 100 <= max(1.5 * measured, 0.1), (key, 100 * (ratio - 1), measured)
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from ecu.analysis import AnalysisConfig, _ice_from_peak, learn
-from ecu.learning import LearningResult, _lstsq, fit_engine_side, interval_kernel_mean, row_operator
+from ecu.learning import LearningResult, lstsq, fit_engine_side, interval_kernel_mean, row_operator
 from plant.model import reduce_to_2dof
 from plant.params import PlantParams
 from tools.paper import experiments as ex
@@ -121,8 +121,8 @@ def test_paired_rows_covariance_matches_monte_carlo():
     estimates, sandwich, plain = [], [], []
     for _ in range(400):
         y = rows(rng.standard_normal(n))
-        theta, cov, _ = _lstsq(xs, y, rows.adjacent)
-        _, cov_plain, _ = _lstsq(xs, y)
+        theta, cov, _ = lstsq(xs, y, rows.adjacent)
+        _, cov_plain, _ = lstsq(xs, y)
         estimates.append(theta)
         sandwich.append(np.sqrt(np.diag(cov)))
         plain.append(np.sqrt(np.diag(cov_plain)))

@@ -71,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "or the value at the sample instant (default for motor_torque); repeat")
     p.add_argument("--identify", action="store_true",
                    help="blind: identify the drivetrain from the log (default with another DBC and no --params)")
-    p.add_argument("--estimate-timing", action="store_true",
-                   help="fit the engine speed's timing against the motor's (two senders; clean logs: see README)")
+    p.add_argument("--estimate-timing", action=argparse.BooleanOptionalAction, default=None,
+                   help="fit the engine speed's timing against the motor's (default where the two speeds "
+                        "come from two messages; --no-estimate-timing: trust the timestamps)")
     p.add_argument("--json", metavar="PATH", help="write the results as JSON")
     p.add_argument("--plot", metavar="PATH.png", help="one figure per start (-startN added when several)")
     p.add_argument("--params", metavar="PATH", help="nominal observer model (JSON/TOML), as python -m ecu")
@@ -202,7 +203,7 @@ class LogAnalysis:
                        "warnings": self.warnings})
 
 
-def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=False,
+def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=None,
                  identify=None, learn=True,
                  vpo=15, tick_ms=20.0, progress=None, stdin=None) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
@@ -243,7 +244,7 @@ def analyze(paths, dbc=None, mapping=None, params=None, **options) -> list[Start
     is one recording.  dbc: None (ours), a path or a cantools Database.  mapping: {role:
     "MESSAGE.SIGNAL"} for another DBC (roles: engine_speed, motor_speed, motor_torque,
     fuel_injection, damper_torque_true).  params: the nominal observer model, a JSON/TOML path,
-    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=False, identify=None (blind: identify the
+    a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=None (two senders: fit their timing; False: the timestamps), identify=None (blind: identify the
     drivetrain from the log; default: with another DBC and no params), sampling={role:
     "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0.
 

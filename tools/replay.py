@@ -21,16 +21,34 @@ from tools.rig.replay_bus import ReplayBus
 
 TIMEOUT_CYCLES = 3.0
 # s: how far two senders' sample instants may be off what their timestamps say (a frame's latency,
-# queueing and transmission on a busy bus: 0.15-2 ms); with --estimate-timing the learning looks
-# for the engine speed's timing within it (ecu.analysis, AnalysisConfig.max_timing_s).  Off by
-# default: foreign-sim, 14 clean starts, mean Keq 3.85 -> 1.11 %, J_ISG 7.29 -> 3.41 %, i 0.14 ->
-# 0.05 % (the estimate 0.15-0.23 ms against the true 0.19-0.22); 14 noisy starts Keq 3.11 -> 4.98 %,
-# max 6.6 -> 17.8 % (the speed noise biases the estimate: up to 1.2 ms)
+# queueing and transmission on a busy bus: 0.15-2 ms); where the engine and the motor speed come
+# from two messages the learning looks for the engine speed's timing within it (ecu.analysis,
+# AnalysisConfig.max_timing_s; --no-estimate-timing: the timestamps as they are) and takes i from
+# the speeds' ratio (AnalysisConfig.kinematic_gear_ratio: the timing biases i = α/β).  foreign-sim,
+# 28 starts, informed: Keq 4.53 -> 2.37 %, J_ISG 4.31 -> 3.88 % with the timing fitted (the
+# estimate 0.15-0.23 ms against the true 0.13-0.23); with i = α/β instead the timing fit had made
+# the 14 noisy starts worse (Keq 3.11 -> 4.98 %: the free α/β traded against it)
 MAX_TIMING_S = 2e-3
 # how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
 # the sender's period; a torque on the bus is the controller's value at the sample instant.
 # Our own DBC's IsgTorque is a mean (its comment): the contract path does not resample.
 DEFAULT_SAMPLING = {"engine_speed": "mean", "motor_speed": "mean", "motor_torque": "point"}
+
+
+SAME_INSTANT_S = 1e-4    # two messages' sample grids this close (and of one period) are one sampling
+
+
+def two_senders(a, b, grid_a, grid_b) -> bool:
+    """Whether two messages (cantools, with their ecu.resample grids) are sampled on two clocks:
+    not the same message, and their fitted sample instants differ (period, or phase by more than
+    SAME_INSTANT_S).  From the timestamps, not the DBC's transmitters: a .sym or .kcd may not name
+    them, and two nodes on one time base sample like one (our plant's EngineData and IsgData)."""
+    if a is b or a.name == b.name:
+        return False
+    if abs(grid_a.period - grid_b.period) > 1e-3 * grid_a.period:
+        return True
+    offset = (grid_a.t0 - grid_b.t0) % grid_a.period
+    return min(offset, grid_a.period - offset) > SAME_INSTANT_S
 
 
 def sampling_of(roles: dict, given: dict) -> dict:
@@ -77,7 +95,7 @@ class Analyzer:
     """Runs the ECU pipeline over the frames of one source after the other."""
 
     def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02,
-                 sampling: dict | None = None, estimate_timing: bool = False):
+                 sampling: dict | None = None, estimate_timing: bool | None = None):
         self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
         self.extract = Extract(db, roles, strict=contract)
         self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
@@ -168,11 +186,15 @@ class Analyzer:
         cycle = round(ref.period, 6)
         self.clock = (clock, cycle)
         pipe.set_input_cycle(cycle)
-        if self.estimate_timing and roles["engine_speed"].message.name != roles["motor_speed"].message.name:
-            # two senders: their relative timing is known only to the latency spread of the bus
-            spread = math.hypot(*(grids[roles[r].message.name].jitter_s for r in ("engine_speed", "motor_speed")))
-            pipe.analysis_config = dataclasses.replace(pipe.analysis_config, max_timing_s=MAX_TIMING_S,
-                                                       timing_prior_s=max(spread / 2, 1e-5))
+        engine_msg, motor_msg = roles["engine_speed"].message, roles["motor_speed"].message
+        if two_senders(engine_msg, motor_msg, grids[engine_msg.name], grids[motor_msg.name]):
+            # two senders: i from the speeds' ratio, and (unless told not to) their relative timing
+            # fitted, known only to the latency spread of the bus
+            cfg = dataclasses.replace(pipe.analysis_config, kinematic_gear_ratio=True)
+            if self.estimate_timing is not False:
+                spread = math.hypot(grids[engine_msg.name].jitter_s, grids[motor_msg.name].jitter_s)
+                cfg = dataclasses.replace(cfg, max_timing_s=MAX_TIMING_S, timing_prior_s=max(spread / 2, 1e-5))
+            pipe.analysis_config = cfg
         target = ref.t0 + ref.period * np.arange(ref.seq[0], ref.seq[-1] + 1)
         for name in sorted(set(need) - {clock}):
             if grids[name].period < ref.period / 1.5:

@@ -37,18 +37,21 @@ TARGETS = {"informed": {"resonance": 1.0, "natural": 1.0, "keq": 3.0, "inertia_i
 # what the accepted-but-off starts have in common, measured on these logs (the analysis cannot say
 # it per start: it does not know the truth)
 KNOWN = (
-    "- **J_ISG low by 4-10 %**: the eq.-6 reduction lumps J3 (between the damper and a shaft as soft as "
-    "the damper or softer) on the ISG side; the ISG's speed sees only the part that moves with it. From "
-    "the simulator's own 1 kHz torques, J_ISG as the ISG equation sees it is 4.0-5.7 % below the reduction "
-    "on the two-stage drivetrains, 0.6-0.9 % on the 2-DOF-like ones.",
+    "- **J_ISG low by 2-10 %: the reduction, not the estimate.** The eq.-6 reduction lumps J3 on the ISG side; "
+    "here J3 sits between the damper and a shaft softer than the damper (Keq/K2 = 0.1-0.8), so it moves with "
+    "the engine and the ISG's speed does not see it. The simulator's own 1 kHz signals, fitted with "
+    "J·ω̇_ISG = T_ISG + T_damper/i − Ce6·ω_ISG, give J_ISG 0.2-0.3 % low on the 2-DOF-like drivetrains "
+    "(J3 ≈ 0) and 2-7 % low on the others; J3 is not observable from the two speeds.",
     "- **Timing between the two senders**: the EMS frames reach the log ~0.2 ms later after their sample "
-    "than the MCU's, which the timestamps cannot tell; 0.3 ms moves Keq by ~12 % on a 15 Hz drivetrain. "
-    "`--estimate-timing` fits it: on the clean logs Keq 3.85 → 1.11 %, J_ISG 7.29 → 3.41 %, i 0.14 → 0.05 % "
-    "(estimates 0.15-0.23 ms against 0.19-0.22); on the noisy logs the white speed noise, integrated into "
-    "the angles, biases the estimate (up to 1.2 ms), so it is off by default.",
+    "than the MCU's (lower envelopes of the latencies 0.57 against 0.38 ms), which the timestamps cannot "
+    "tell; 0.3 ms moves Keq by ~12 % on a 15 Hz drivetrain. With two senders the learning fits it and takes "
+    "i from the speeds' ratio (the free α/β had absorbed part of the timing: i 0.17 % off, max 0.66); "
+    "`--no-estimate-timing` trusts the timestamps (informed Keq 4.53 %, J_ISG 4.31 % instead of 2.19 / 4.17).",
+    "- **The natural frequency's floor**: the 2-DOF model with the exact reduced parameters is 0.80 % "
+    "(max 1.93) off the 6-DOF mode 2 on these starts.",
     "- **White speed noise** (0.2-1.0 rad/s per sample): its integral, the angle, random-walks, an "
     "errors-in-variables error in the twist that the least squares does not model (our plant's sensor "
-    "model jitters the angle instead, which stays bounded).",
+    "model jitters the angle instead, which stays bounded); the noisy starts scatter most.",
 )
 
 
