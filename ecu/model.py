@@ -31,6 +31,8 @@ import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
+from dbc.files import read_text_file
+
 
 class ModelError(ValueError):
     """Invalid observer-model parameters (message names the file and key)."""
@@ -154,9 +156,7 @@ def load_model(path: str | Path) -> DrivetrainModel:
 
     path = Path(path)
     try:
-        if path.stat().st_size > MAX_FILE_BYTES:
-            raise ModelError(f"{path}: larger than {MAX_FILE_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
+        text = read_text_file(path, MAX_FILE_BYTES)
         data = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
     except OSError as exc:
         raise ModelError(f"{path}: cannot read: {exc.strerror or exc}") from None

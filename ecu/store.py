@@ -17,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from dbc.files import FileTooLarge, NotARegularFile, read_text_file
+
 from .learning import LearningBounds
 from .model import DrivetrainModel, ModelError
 
@@ -51,16 +53,18 @@ class Store:
         """Read the store; returns the learned parameter dict (or None if the file is absent)."""
         self._remove_stale_temporaries()
         try:
-            size = self.path.stat().st_size
+            text = read_text_file(self.path, MAX_STORE_BYTES)
         except FileNotFoundError:
             return None
+        except (NotARegularFile, FileTooLarge) as exc:
+            raise StoreError(f"{self.path}: {exc.strerror}, not loaded") from None
         except OSError as exc:
             raise StoreError(f"{self.path}: cannot read: {exc.strerror or exc}") from None
-        if size > MAX_STORE_BYTES:
-            raise StoreError(f"{self.path}: larger than {MAX_STORE_BYTES} bytes, not loaded")
+        except UnicodeDecodeError as exc:
+            raise StoreError(f"{self.path}: corrupt store ({exc.__class__.__name__}: {exc})") from None
         try:
-            data = json.loads(self.path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+            data = json.loads(text)
+        except (UnicodeDecodeError, ValueError, RecursionError) as exc:
             raise StoreError(f"{self.path}: corrupt store ({exc.__class__.__name__}: {exc})") from None
         if not isinstance(data, dict) or type(data.get("version")) is not int or data["version"] != VERSION:
             raise StoreError(f"{self.path}: not a version-{VERSION} ECU store")

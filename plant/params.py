@@ -27,6 +27,8 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from dbc.files import read_text_file
+
 
 class ParamsError(ValueError):
     """A parameter file or value is invalid; the message names the file and key."""
@@ -158,9 +160,7 @@ def load_params(path: str | Path) -> PlantParams:
     """Load parameters from a JSON or TOML file (by suffix); size-limited, no code execution."""
     path = Path(path)
     try:
-        if path.stat().st_size > MAX_PARAMS_BYTES:
-            raise ParamsError(f"{path}: larger than {MAX_PARAMS_BYTES} bytes")
-        text = path.read_text(encoding="utf-8")
+        text = read_text_file(path, MAX_PARAMS_BYTES)
     except OSError as exc:
         raise ParamsError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except UnicodeDecodeError:
