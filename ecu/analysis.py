@@ -76,7 +76,7 @@ class AnalysisConfig:
     # i from the speeds (the angles both shafts turned while fired, kinematic_ratio), held in the
     # ISG fit, instead of i = α/β from the dynamics.  For two senders (tools.replay sets it): their
     # relative timing biases α/β, on the foreign simulator's 28 starts i was 0.17 % off on average
-    # (max 0.66), the speeds' ratio 0.03 % (max 0.15).  Not for one sender: on our plant α/β is
+    # (max 0.66), the speeds' ratio 0.03 % (max 0.14).  Not for one sender: on our plant α/β is
     # 0.002 % off, while the fired window's twist crosses the damper's kink and the backlash and
     # its short loaded stretch gives i 0.09 % off (15 drivetrains: Keq 0.48 -> 1.42 %)
     kinematic_gear_ratio: bool = False
