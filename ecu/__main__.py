@@ -37,6 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-ms", type=float, default=20.0, help="tick period in ms (default 20)")
     p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters (fixed-parameter ESKF)")
     p.add_argument("--vpo", type=int, default=15, help="CWT voices per octave (default 15, as the paper)")
+    p.add_argument("--auth", metavar="KEYFILE",
+                   help="accept only SecOC-authenticated input frames (needs --fd and the 'auth' extra): "
+                        "AES-128-CMAC with the key in KEYFILE (16 raw bytes or 32 hex digits, mode 600); "
+                        "layout: dbc/powertrain_secoc.dbc")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
@@ -58,6 +62,7 @@ def run(args) -> int:
     import dataclasses
 
     import dbc
+    from dbc import secoc
     from dbc.bus import bus_description, open_bus
 
     from . import identify
@@ -76,6 +81,11 @@ def run(args) -> int:
         dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
     except dbc.DbcError as exc:
         raise dbc.DbcError(f"DBC file {args.dbc or dbc.DBC_PATH}: {exc}") from None
+    verifier = None
+    if args.auth is not None:       # before the bus: a bad key file is one error line
+        if not getattr(args, "fd", False):
+            raise ValueError("--auth needs --fd: the secured input frames are 20-byte CAN FD frames")
+        verifier = secoc.Verifier(secoc.load_key(args.auth))
     if args.identify and args.params:
         raise ValueError("--identify (blind) and --params (a nominal model) exclude each other")
     try:
@@ -101,7 +111,7 @@ def run(args) -> int:
         pipeline.model_source = "learned"
     bus = open_bus(args)
     service = EcuService(bus, pipeline, db=db, store=store, max_starts=args.max_starts,
-                         tick_s=args.tick_ms / 1000.0)
+                         tick_s=args.tick_ms / 1000.0, verifier=verifier)
 
     def stop(signum, frame):
         service.stop_requested = True
@@ -114,6 +124,7 @@ def run(args) -> int:
     gc.freeze()
     try:
         service.emit({"event": "ready", **bus_description(bus, args), "tick_ms": args.tick_ms,
+                      **({"auth": secoc.PROFILE} if verifier else {}),
                       "model": model.as_dict(), "from_store": from_store})
         service.run()
     finally:

@@ -5,7 +5,8 @@ feed the estimator the same samples for the same frames.
 
 Validation, in order (each rejection is counted by reason, never decoded as data): error and
 remote frames, CAN FD frames, IDs that are not an input of this ECU (contract outputs and
-PlantTruth are ignored and counted apart), wrong DLC, E2E CRC, a non-finite timestamp, E2E
+PlantTruth are ignored and counted apart), wrong DLC (with `verifier`, SecOC instead: the
+frame must be a 20-byte CAN FD frame whose MAC and freshness verify, dbc.secoc), E2E CRC, a non-finite timestamp, E2E
 alive counter (invalid, repeated, wrong sequence), decoding, non-finite or out-of-range values
 (outside the DBC's min/max).
 
@@ -78,8 +79,11 @@ class InputDecoder:
 
     INPUTS = (dbc.ENGINE_DATA, dbc.ISG_DATA)
 
-    def __init__(self, db=None, max_delta: int = 3):
+    def __init__(self, db=None, max_delta: int = 3, verifier=None):
         self.db = db if db is not None else dbc.load()
+        # SecOC (python -m ecu --fd --auth): a dbc.secoc.Verifier; input frames are then 20-byte
+        # CAN FD frames whose authentic PDU (bytes 0..7) goes on through the checks below
+        self.verifier = verifier
         dbc.require_messages(self.db, {dbc.ENGINE_DATA: ("EngineSpeed", "FuelInjection"),
                                        dbc.ISG_DATA: ("IsgSpeed", "IsgTorque")})
         # The DBC's cycle time is the nominal one; the actual cycle is measured from the first
@@ -123,7 +127,7 @@ class InputDecoder:
         if msg.is_remote_frame:
             self._reject("remote_frame")
             return False
-        if getattr(msg, "is_fd", False):
+        if getattr(msg, "is_fd", False) and self.verifier is None:
             self._reject("fd_frame")
             return False
         stream = self.streams.get(msg.arbitration_id) if not msg.is_extended_id else None
@@ -134,7 +138,12 @@ class InputDecoder:
                 self._reject("unknown_id")
             return False
         data = bytes(msg.data)
-        if len(data) != 8 or msg.dlc != 8:
+        if self.verifier is not None:
+            data, reason = self.verifier.verify(stream.frame_id, data, bool(getattr(msg, "is_fd", False)))
+            if reason is not None:
+                self._reject(reason)            # dbc.secoc.REASONS
+                return False
+        elif len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
             return False
         if not e2e.check_crc(stream.frame_id, data):
@@ -316,4 +325,5 @@ class InputDecoder:
                 "ignored": self.counts["ignored"], "unpaired": self.counts["unpaired"],
                 "lost_frames": self.lost_frames, "resyncs": self.counts["resync"],
                 "counter_restarts": self.counts["counter_restart"], "rejected": dict(self.rejected),
-                "rejected_total": self.rejected_total}
+                "rejected_total": self.rejected_total,
+                **({"auth_resyncs": self.verifier.resyncs} if self.verifier is not None else {})}

@@ -29,7 +29,7 @@ import time
 import can
 
 import dbc
-from dbc import EcuState, FaultFlag
+from dbc import EcuState, FaultFlag, secoc
 from dbc.codec import ProtectedEncoder
 
 from .frames import RESTART_GAP_CYCLES, InputDecoder
@@ -69,11 +69,11 @@ class ClampingEncoder(ProtectedEncoder):
 class EcuService:
     def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
                  max_starts: int | None = None, tick_s: float = 0.02, emit=None,
-                 send_offset_s: float = SEND_OFFSET_S):
+                 send_offset_s: float = SEND_OFFSET_S, verifier=None):
         self.bus = bus
         self.db = db if db is not None else dbc.load()
         self.pipeline = pipeline
-        self.decoder = InputDecoder(self.db)
+        self.decoder = InputDecoder(self.db, verifier=verifier)     # verifier: SecOC (--auth)
         # scipy's expm stays off the ticks
         pipeline.set_input_cycle(pipeline.cycle_s or self.decoder.cycle_s)
         self._warm_analysis()
@@ -168,7 +168,8 @@ class EcuService:
         if dbc.ISG_DATA in self.timed_out:
             flags |= FaultFlag.ISG_DATA_TIMEOUT
         bad = self.decoder.rejected
-        if bad["crc"] or bad["counter_repeated"] or bad["counter_sequence"] or bad["counter_invalid"]:
+        if bad["crc"] or bad["counter_repeated"] or bad["counter_sequence"] or bad["counter_invalid"] \
+                or any(bad[r] for r in secoc.REASONS):          # the input protection failed
             flags |= FaultFlag.E2E_ERROR
         if bad["range"]:
             flags |= FaultFlag.INPUT_RANGE

@@ -24,6 +24,7 @@ import can
 
 import dbc
 from dbc import bus as dbc_bus
+from dbc import secoc
 from dbc.cli import prog
 from dbc.errors import UsageError
 
@@ -63,6 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="PATH",
                    help="write frames to a log file instead of a bus (format by suffix: "
                         ".log candump, .asc, .blf, .csv, .trc …; simulated timestamps)")
+    p.add_argument("--auth", metavar="KEYFILE",
+                   help="send EngineData and IsgData SecOC-authenticated (needs --fd and the 'auth' extra): "
+                        "AES-128-CMAC with the key in KEYFILE (16 raw bytes or 32 hex digits, mode 600); "
+                        "layout: dbc/powertrain_secoc.dbc")
     p.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     dbc_bus.add_bus_arguments(p)
     return p
@@ -75,6 +80,8 @@ def check_args(args) -> None:
                          f"{DEFAULT_STEP_S * 1e3:g} ms")
     if args.starts < 1:
         raise UsageError(f"--starts {args.starts}: must be ≥ 1")
+    if args.auth is not None and not getattr(args, "fd", False):
+        raise UsageError("--auth needs --fd: the secured frames are 20-byte CAN FD frames")
     for name in ("idle", "speed_noise_rpm", "isg_disturbance_nm", "initial_rest"):
         value = getattr(args, name)
         if value is not None and not value >= 0.0:   # also rejects NaN
@@ -95,12 +102,13 @@ def run(args) -> int:
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.append(True))
-    encoder = can_front.FrameEncoder(dbc.load())
+    signer = secoc.Signer(secoc.load_key(args.auth)) if args.auth is not None else None
+    encoder = can_front.FrameEncoder(dbc.load(), signer=signer)
     samples = simulate(params, starts=args.starts, idle_s=args.idle, cycle_s=cycle_s,
                        disturbances=Disturbances(args.speed_noise_rpm, args.isg_disturbance_nm,
                                                  args.seed),
                        initial_rest_s=args.initial_rest)
-    ready = {"event": "ready", "cycle_ms": args.cycle_ms}
+    ready = {"event": "ready", "cycle_ms": args.cycle_ms, **({"auth": secoc.PROFILE} if signer else {})}
     if args.log:
         stats = can_front.write_log(
             args.log, samples, encoder, on_event=emit, should_stop=lambda: bool(stop),

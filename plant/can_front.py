@@ -8,6 +8,10 @@ always in the order EngineData, IsgData, PlantTruth (all with the DBC's 10 ms cy
     PlantTruth   DamperTorqueTrue [N·m], EngineTorqueTrue [N·m], StartId (mod 65536),
                  DamperTwistTrue [rad]   (validation only)
 
+With a SecOC signer (`--fd --auth KEYFILE`) EngineData and IsgData leave as 20-byte CAN FD
+frames (dbc.secoc: the same payload, then a truncated freshness value and MAC); PlantTruth stays
+classic and unauthenticated (validation only).
+
 Values are quantised by cantools (rounded to the signal's resolution); values outside a
 signal's [min, max] are clamped to it and counted in `FrameEncoder.clamped` (never raised).
 """
@@ -37,8 +41,11 @@ class FrontError(RuntimeError):
 class FrameEncoder:
     """Encodes one `Sample` into its three `can.Message`s (counters and E2E CRC filled)."""
 
-    def __init__(self, db=None):
+    def __init__(self, db=None, signer=None):
         db = dbc.load() if db is None else db
+        # SecOC (python -m plant --fd --auth): a dbc.secoc.Signer; EngineData and IsgData then
+        # leave as 20-byte CAN FD frames, their classic payload followed by freshness and MAC
+        self._signer = signer
         dbc.require_messages(db, {n: dbc.CONTRACT[n] for n in
                                   (dbc.ENGINE_DATA, dbc.ISG_DATA, dbc.PLANT_TRUTH)})
         self._encoders = [ProtectedEncoder(db, n)
@@ -80,8 +87,11 @@ class FrameEncoder:
         frames = []
         for enc in self._encoders:
             data = enc.encode(self._clamp(enc.message.name, values[enc.message.name]))
+            secured = self._signer is not None and enc.message.name in dbc.E2E_MESSAGES
+            if secured:
+                data = self._signer.secure(enc.frame_id, data)
             frames.append(can.Message(arbitration_id=enc.frame_id, is_extended_id=False,
-                                      is_rx=False, data=data, timestamp=sample.t))
+                                      is_rx=False, data=data, timestamp=sample.t, is_fd=secured))
         self.frames += len(frames)
         return frames
 
