@@ -26,7 +26,8 @@ def test_quick_bench_emits_json(tmp_path):
     assert {"meta", "targets", *SECTIONS} <= set(res)
     for name in SECTIONS:
         assert "error" not in res[name], (name, res[name].get("traceback"))
-    assert {"ticks", "analysis", "cwt", "filler_capacity", "model_switch"} <= set(res["ecu"])
+    assert {"ticks", "analysis", "cwt", "filler_capacity", "model_switch", "secoc"} <= set(res["ecu"])
+    assert "verify_us_per_frame" in res["ecu"]["secoc"] or "skipped" in res["ecu"]["secoc"]
     assert {"20ms", "10ms", "1ms"} <= set(res["ecu"]["ticks"])
     assert {"tools_decode", "logreader_script", "cantools_cli", "identical_csv", "speedup_cpu",
             "fixed_costs", "breakdown"} <= set(res["decode"])

@@ -5,7 +5,7 @@ pick instead, side by side in one run.
                           [--only SECTION,...] [--keep DIR]
 
 Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start analysis,
-CWT vs PyWavelets), bus (output period and jitter seen by an independent listener process,
+CWT vs PyWavelets, SecOC's sign and verify cost per frame), bus (output period and jitter seen by an independent listener process,
 drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
 drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
 ``cantools decode``, on a generated candump log), analysis (a long log with many starts).
@@ -47,7 +47,8 @@ def _config(args) -> dict:
             "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
             "udp_rates": () if quick else (64000, 96000),
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
-            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20}
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
+            "secoc_frames": 2_000 if quick else 20_000, "secoc_repeat": 3 if quick else 7}
 
 
 # --------------------------------------------------------------------------- sections
@@ -64,6 +65,8 @@ def run_ecu(cfg, tmp):
     out["cwt"] = bench_ecu.cwt_comparison(captured, cfg["cwt_repeat"])
     out["filler_capacity"] = bench_ecu.filler_capacity()
     out["model_switch"] = bench_ecu.model_switch_cost()
+    from tools.bench.auth import secoc_cost
+    out["secoc"] = secoc_cost(cfg["secoc_frames"], cfg["secoc_repeat"])
     return out
 
 
@@ -140,6 +143,14 @@ def table(r: dict, cfg: dict) -> str:
     if ms:
         row("ecu", "ESKF adopts learned model (report tick): default BLAS threads vs OPENBLAS_NUM_THREADS=1",
             f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} CPU")
+    sc = e.get("secoc") or {}
+    if "skipped" in sc:
+        row("ecu", "SecOC (--fd --auth) cost per frame", "not measured: " + sc["skipped"])
+    elif sc:
+        row("ecu", f"{sc['profile']}: CPU per frame, sign / verify",
+            f"{sc['sign_us_per_frame']} / {sc['verify_us_per_frame']} us")
+        row("ecu", f"ECU input path (accept + pairing, {sc['input_path_frames']} plant frames): plain / SecOC",
+            f"{sc['ecu_input_us_per_frame_plain']} / {sc['ecu_input_us_per_frame_secoc']} us per frame")
     b = r.get("bus", {})
     for name, t in (b.get("timing") or {}).items():
         row("bus", f"{name} period p50/p99/max (nominal {t['nominal_ms']:g} ms)", _stats(t["period_ms"]))
