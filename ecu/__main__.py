@@ -28,8 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dbc", metavar="PATH", help="CAN database (default: the bundled dbc/powertrain.dbc)")
     p.add_argument("--params", metavar="PATH", help="nominal observer-model parameters (JSON/TOML): "
                    "keq, gear_ratio, inertia_isg, inertia_ice, backlash_angle, damper_* …")
-    p.add_argument("--store", metavar="PATH", help="learned-parameter store (JSON, written atomically); "
-                   "loaded at start-up as the initial model")
+    p.add_argument("--store", metavar="PATH", help="the store (SQLite, created if absent): every start's "
+                   "report, a start id that goes on across restarts, the learned set loaded at start-up as "
+                   "the initial model; locked (one ECU per store); a JSON store of earlier versions is imported "
+                   "(kept as PATH.json-migrated-TIME), a corrupt one moved aside (PATH.corrupt-TIME); a "
+                   "symbolic link is refused. Look inside: python -m ecu.store dump PATH")
     p.add_argument("--identify", action="store_true",
                    help="blind: no nominal model; the first start identifies the drivetrain from its own "
                         "samples (linear chain), later starts run on what was learned (excludes --params)")
@@ -65,7 +68,7 @@ def run(args) -> int:
     from .model import DrivetrainModel, load_model
     from .pipeline import EcuPipeline
     from .service import EcuService
-    from .store import Store, StoreError
+    from .store import Store, StoreCorrupt
 
     if args.max_starts is not None and args.max_starts < 1:
         raise ValueError("--max-starts must be ≥ 1")
@@ -86,20 +89,31 @@ def run(args) -> int:
         raise ValueError(f"{args.params}: not a valid parameter file: nested too deeply") from None
     store = None
     from_store = False
-    if args.store:
+    if args.store:      # a locked, linked, special or unreadable store: exit 2 (the file left as it is)
         store = Store(args.store)
         try:
-            if store.load():
-                model = store.apply(model)
-                from_store = True
-        except StoreError as exc:
-            print(json.dumps({"event": "fault", "fault": f"{exc}; using the nominal parameters"}), flush=True)
+            store.load()
+        except StoreCorrupt as exc:     # moved aside: a fresh store at the path
+            print(json.dumps({"event": "fault", "fault": f"{exc}; using the nominal parameters",
+                              "moved_to": str(exc.moved_to)}), flush=True)
             store = Store(args.store)
+            store.load()
+        if store.migrated_to is not None:
+            print(json.dumps({"event": "store_migrated", "store": str(store.path), "starts": store.migrated_starts,
+                              "json_kept_as": str(store.migrated_to)}), flush=True)
+        if store.learned:
+            model = store.apply(model)
+            from_store = True
     pipeline = EcuPipeline(model=model, learn=not args.no_learn, identify=args.identify and not from_store,
                            analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
     if from_store:
         pipeline.model_source = "learned"
-    bus = open_bus(args)
+    try:
+        bus = open_bus(args)
+    except BaseException:
+        if store is not None:
+            store.close()
+        raise
     service = EcuService(bus, pipeline, db=db, store=store, max_starts=args.max_starts,
                          tick_s=args.tick_ms / 1000.0)
 
@@ -118,6 +132,8 @@ def run(args) -> int:
         service.run()
     finally:
         bus.shutdown()
+        if store is not None:
+            store.close()
         service.emit({"event": "stopped", **service.summary()})
     return 0
 

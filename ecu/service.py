@@ -16,7 +16,9 @@ Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumula
 4. at deadline + SEND_OFFSET_S, send EcuTorqueEstimate (every tick) and EcuStatus (every
    100 ms), so that their send times do not move with the work steps 1-3 found; then a start
    that ended in this tick is analysed and its result frames sent (the pipeline defers the
-   analysis to here, EcuPipeline.complete_analysis);
+   analysis to here, EcuPipeline.complete_analysis), each written to the store (when there is
+   one) before its frames are sent; a start's begin or abort found in steps 1-3 is written
+   to the store here too, after the cyclic sends;
 5. count an overrun when the work ends after the deadline (and apart, as `overruns_starved`,
    those whose tick used less CPU time than one period: the OS ran something else meanwhile).
 """
@@ -34,7 +36,7 @@ from dbc.codec import ProtectedEncoder
 
 from .frames import RESTART_GAP_CYCLES, InputDecoder
 from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
-from .store import Store
+from .store import Store, StoreError
 
 MAX_FRAMES_PER_TICK = 20000
 # the cyclic frames leave this long after the tick's deadline: time for the receive and the
@@ -78,6 +80,9 @@ class EcuService:
         pipeline.set_input_cycle(pipeline.cycle_s or self.decoder.cycle_s)
         self._warm_analysis()
         self.store = store
+        if store is not None:       # start ids go on from the last one the store has seen
+            pipeline.start_id = max(pipeline.start_id, store.last_start_id)
+        self.store_pending: list = []    # begun/aborted starts, written after the tick's sends
         self.max_starts = max_starts
         self.tick_s = tick_s
         self.send_offset_s = send_offset_s
@@ -179,21 +184,33 @@ class EcuService:
     # ---- events ------------------------------------------------------------------------
     def _handle(self, event) -> None:
         if isinstance(event, StartBegun):
+            if self.store is not None:
+                self.store_pending.append(lambda store, sid=event.start_id: store.begin(sid))
             self.emit({"event": "start_begun", "start_id": event.start_id, "t": event.t})
         elif isinstance(event, StartAborted):
+            if self.store is not None:
+                self.store_pending.append(lambda store, e=event: store.record_aborted(e.start_id, e.t, e.reason))
             self.emit({"event": "start_aborted", "start_id": event.start_id, "t": event.t, "reason": event.reason})
         elif isinstance(event, StartReport):
             self.reports += 1
-            self._send_results(event)
             info = event.to_dict()
-            if self.store is not None:
-                try:
-                    learned = event.model_after.learned() if event.analysis.learning.accepted else None
-                    self.store.record(info, learned)
-                except OSError as exc:
-                    self.pipeline.faults |= FaultFlag.STORE_ERROR
-                    self.emit({"event": "fault", "fault": f"store write failed: {exc}"})
+            self._store_write()
+            if self.store is not None:      # persisted before its result frames are sent
+                learned = event.model_after.learned() if event.analysis.learning.accepted else None
+                self._store_write(lambda store: store.record(info, learned))
+            self._send_results(event)
             self.emit({"event": "report", **info})
+
+    def _store_write(self, write=None) -> None:
+        """The pending writes (a begun or aborted start), then `write`: one transaction each;
+        a failure is a STORE_ERROR fault and a `fault` line, the ECU goes on."""
+        pending, self.store_pending = self.store_pending + ([write] if write else []), []
+        for w in pending:
+            try:
+                w(self.store)
+            except (OSError, StoreError) as exc:
+                self.pipeline.faults |= FaultFlag.STORE_ERROR
+                self.emit({"event": "fault", "fault": f"store write failed: {' '.join(str(exc).split())}"})
 
     # ---- the tick ----------------------------------------------------------------------
     def _feed(self, samples) -> None:
@@ -230,6 +247,8 @@ class EcuService:
                 self._sleep(wait)
                 self.waited_s = self._clock() - t0    # idle, not the tick's cost
         self._send_cyclic()
+        if self.store_pending:
+            self._store_write()
         for event in self.pipeline.complete_analysis():
             self._handle(event)
         self.ticks += 1

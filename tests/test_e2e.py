@@ -53,7 +53,7 @@ def test_learning_from_20_percent_off(live, tmp_path):
            "inertia_isg": nominal.inertia_isg * 1.2, "inertia_ice": nominal.inertia_ice * 1.2}
     params = tmp_path / "off.json"
     params.write_text(json.dumps(off))
-    store = tmp_path / "store.json"
+    store = tmp_path / "store.db"
     ecu = live.ecu("--max-starts", "2", "--params", str(params), "--store", str(store))
     live.plant("--starts", "2", "--idle", "0.5")
     first = ecu.wait_for("report", 30)
@@ -65,8 +65,9 @@ def test_learning_from_20_percent_off(live, tmp_path):
     assert abs(first["gear_ratio"] / nominal.gear_ratio - 1) < 0.005
     assert rmse2 < 0.5 * rmse1, f"RMSE first start {rmse1:.2f} N·m, after learning {rmse2:.2f} N·m"
     # the store holds the learned set; a restarted ECU starts from it
-    saved = json.loads(store.read_text())
-    assert saved["learned"] is not None and len(saved["history"]) == 2
+    from ecu.store import read_store
+    saved = read_store(store)
+    assert saved["learned"] is not None and [r["start_id"] for r in saved["starts"]] == [1, 2]
     again = live.ecu("--params", str(params), "--store", str(store))
     ready = again.wait_for("ready", 10)
     assert (ready["interface"], ready["channel"]) == ("udp_multicast", live.group)   # not "unknown"

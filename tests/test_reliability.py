@@ -416,12 +416,15 @@ def test_plant_killed_mid_start_then_back(live, truth):
 
 
 def test_ecu_killed_and_restarted_keeps_its_store(live, tmp_path):
-    """Three ECU lives on one plant run (three starts): SIGKILL right after a store write, SIGKILL
-    at a random moment, SIGTERM at the end.  The store always loads and holds the last completed
-    start; a restarted ECU starts from it and sweeps the temporary file a killed one left."""
+    """Three ECU lives on one plant run (three starts): SIGKILL right after a report, SIGKILL at
+    a random moment, SIGTERM at the end.  Each killed ECU leaves SQLite's WAL file (checked
+    first, so that the clean-up check below can fail); the store then loads with every reported
+    start (persisted before its frames were sent), a restarted ECU starts from it and its start
+    ids go on from the last life's; closed cleanly, no WAL is left."""
     from ecu.store import Store
 
-    store = tmp_path / "ecu-store.json"
+    store = tmp_path / "ecu-store.db"
+    wal = tmp_path / "ecu-store.db-wal"
     rest = tmp_path / "plant.json"          # 1.2 s at rest between starts: time for a restart
     rest.write_text(json.dumps({"scenario": {"rest_time_s": 1.2}}))
     rng = random.Random(5)
@@ -435,7 +438,6 @@ def test_ecu_killed_and_restarted_keeps_its_store(live, tmp_path):
         if reported and any(r["params_accepted"] for r in reported):
             last = [r for r in reported if r["params_accepted"]][-1]
             assert ready["from_store"] and all(ready["model"][k] == pytest.approx(last[k]) for k in PARAMS)
-        assert not list(tmp_path.glob(".ecu-store.json.*.tmp")), "a killed writer's temporary file was not swept"
         if life == 0:
             reported.append(ecu.wait_for("report", 20))
             ecu.popen.send_signal(signal.SIGKILL)
@@ -447,14 +449,20 @@ def test_ecu_killed_and_restarted_keeps_its_store(live, tmp_path):
             wait_outcomes(ecu, 1, 5)
             ecu.stop()
         ecu.popen.wait()
+        if life < 2:
+            assert wal.is_file(), "a killed ECU left no WAL file: the clean-up check below would be vacuous"
         reported += [e for e in outcomes(ecu) if e["event"] == "report" and e not in reported]
         loaded = Store(store)
-        learned = loaded.load()                        # never raises: never a half-written file
-        assert len(loaded.history) == len(reported)
-        assert [h["start_id"] for h in loaded.history] == [r["start_id"] for r in reported]
+        learned = loaded.load()                        # never raises: the WAL is recovered
+        starts = loaded.starts()
+        loaded.close()
+        assert not wal.exists(), "the WAL was not checked in and removed when the store was closed"
+        assert [h["start_id"] for h in starts if h["status"] != "aborted"] == [r["start_id"] for r in reported]
+        ids = [h["start_id"] for h in starts]
+        assert ids == sorted(set(ids)), ids             # start ids never repeat across lives
         accepted = [r for r in reported if r["params_accepted"]]
         if accepted:
             assert learned == {k: pytest.approx(accepted[-1][k]) for k in PARAMS}
         assert (store.stat().st_mode & 0o777) == 0o600
-    print(f"\nECU lives: 3 (2 SIGKILL), starts reported {len(reported)}")
+    print(f"\nECU lives: 3 (2 SIGKILL), starts reported {len(reported)}: ids {[r['start_id'] for r in reported]}")
     assert len(reported) >= 2

@@ -29,18 +29,22 @@ ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 # ---- the store under SIGKILL, 100 rounds --------------------------------------------------------
 
 def test_store_survives_sigkill_mid_write_100_rounds(tmp_path):
-    """A writer (a forked child) records starts into a 1000-entry store (about 20 ms per write)
-    and is SIGKILLed at a random moment, 100 times.  After each kill the store loads and holds
-    the last start whose write completed (or the one being renamed into place), never less."""
-    from ecu.store import MAX_HISTORY, Store
+    """A writer (a forked child) records starts into a 20,000-row store and is SIGKILLed at a
+    random moment, 100 times.  After each kill the killed writer's WAL file is there (what a
+    write leaves until the store is closed), the store loads and holds the last start whose
+    write completed (or the one being committed), never less, and closing it removes the WAL."""
+    from ecu.store import Store
 
-    path = tmp_path / "store.json"
+    path = tmp_path / "store.db"
+    wal = tmp_path / "store.db-wal"
     seed = Store(path)
-    seed.history = [{"time": 0.0, "start_id": -1, "reasons": ["x" * 200]}] * (MAX_HISTORY - 1)
-    seed.learned = {"keq": 1585.0, "gear_ratio": 2.1, "inertia_isg": 0.0876, "inertia_ice": 0.38}
-    seed.write()
+    seed.load()
+    seed.append_rows([(i, 0.0, "rejected", 0, json.dumps(["x" * 200]), None, None, None, None, "{}")
+                      for i in range(1, 20_000)])
+    seed.record({"start_id": 20_000, "params_accepted": True, "reasons": []}, LEARNED)
+    seed.close()
     rng = random.Random(11)
-    next_id, mid_write = 0, 0
+    next_id, mid_write = 20_001, 0
     for _ in range(100):
         r, w = os.pipe()
         pid = os.fork()
@@ -49,35 +53,41 @@ def test_store_survives_sigkill_mid_write_100_rounds(tmp_path):
             try:
                 s = Store(path)
                 s.load()
+                os.write(w, b"r\n")                    # open: the kills fall among the writes
                 k = next_id
                 while True:
                     os.write(w, b"b%d\n" % k)
-                    s.record({"start_id": k}, {"keq": 1000.0 + k, "gear_ratio": 2.1, "inertia_isg": 0.0876,
-                                               "inertia_ice": 0.38})
+                    s.record({"start_id": k, "params_accepted": True, "reasons": []},
+                             {**LEARNED, "keq": 1000.0 + k % 1000})
                     os.write(w, b"d%d\n" % k)
                     k += 1
             finally:
                 os._exit(1)
         os.close(w)
-        time.sleep(rng.uniform(0.0, 0.06))
+        head = os.read(r, 2)
+        time.sleep(rng.uniform(0.0, 0.02))
         os.kill(pid, signal.SIGKILL)
         os.waitpid(pid, 0)
         with os.fdopen(r, "rb") as pipe:
-            marks = pipe.read().split()
+            marks = (head + pipe.read()).split()
         done = [int(m[1:]) for m in marks if m[:1] == b"d"]
         begun = [int(m[1:]) for m in marks if m[:1] == b"b"]
         mid_write += bool(begun) and (not done or begun[-1] > done[-1])
+        assert wal.is_file(), "the killed writer left no WAL file: the check below would be vacuous"
         store = Store(path)
         learned = store.load()
-        last = store.history[-1]["start_id"]
+        (last,) = store.conn.execute("SELECT MAX(start_id) FROM starts").fetchone()
+        (rows,) = store.conn.execute("SELECT COUNT(*) FROM starts").fetchone()
+        store.close()
         allowed = {done[-1] if done else next_id - 1} | ({begun[-1]} if begun else set())
         assert last in allowed, (last, begun[-3:], done[-3:])
-        assert learned["keq"] == 1000.0 + last if last >= 0 else learned["keq"] == 1585.0
-        assert len(store.history) == MAX_HISTORY - 1 + (last >= 0) or len(store.history) == MAX_HISTORY
+        assert learned["keq"] == (1000.0 + last % 1000 if last > 20_000 else LEARNED["keq"])
+        assert rows == last
         assert (path.stat().st_mode & 0o777) == 0o600
-        assert not list(tmp_path.glob(".store.json.*.tmp"))       # swept by load()
+        assert not wal.exists(), "closing the store did not check the WAL in and remove it"
         next_id = last + 1
-    print(f"\nstore kill rounds: 100, killed during a write: {mid_write}, starts recorded: {next_id}")
+    print(f"\nstore kill rounds: 100 at 20,000 rows, killed during a write: {mid_write}, "
+          f"starts recorded: {next_id - 20_001}")
     assert mid_write >= 30
 
 
@@ -109,14 +119,16 @@ BAD_STORES = {
 
 @pytest.mark.parametrize("case", sorted(BAD_STORES))
 def test_bad_store_is_a_clear_store_error(tmp_path, case):
-    from ecu.store import Store, StoreError
+    """A bad (JSON) store: a one-line error naming the file, and the file moved aside, unchanged."""
+    from ecu.store import Store, StoreCorrupt
 
     path = tmp_path / "store.json"
     path.write_bytes(BAD_STORES[case])
-    with pytest.raises(StoreError) as err:
+    with pytest.raises(StoreCorrupt) as err:
         Store(path).load()
     text = str(err.value)
     assert text.startswith(str(path)) and "\n" not in text and len(text) < 400
+    assert err.value.moved_to.read_bytes() == BAD_STORES[case] and not path.exists()
 
 
 def test_store_size_limit_and_permissions(tmp_path):
@@ -124,19 +136,22 @@ def test_store_size_limit_and_permissions(tmp_path):
 
     big = tmp_path / "big.json"
     big.write_bytes(b'{"version": 1, "history": [' + b'{}, ' * (MAX_STORE_BYTES // 4) + b'{}]}')
-    with pytest.raises(StoreError, match="larger than"):
+    with pytest.raises(StoreError, match="larger than"):     # read no further than the limit
         Store(big).load()
-    path = tmp_path / "store.json"
-    path.write_text("{}")
-    path.chmod(0o644)
+    path = tmp_path / "store.db"
     old = os.umask(0)
     try:
         s = Store(path)
+        s.load()
         s.record({"start_id": 1}, LEARNED)
+        # owner only, whatever the umask: the database, SQLite's files beside it, the lock
+        modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.iterdir() if p.name.startswith("store.db")}
+        s.close()
     finally:
         os.umask(old)
-    assert (path.stat().st_mode & 0o777) == 0o600          # owner only, whatever the umask
-    assert Store(path).load() == LEARNED
+    assert modes == {"store.db": 0o600, "store.db-wal": 0o600, "store.db-shm": 0o600, "store.db.lock": 0o600}
+    with Store(path) as again:
+        assert again.learned == LEARNED
 
 
 def _ecu_until_ready(*args) -> tuple[list[dict], Proc]:
@@ -164,6 +179,7 @@ def test_ecu_with_a_corrupt_store_says_so_and_uses_nominal_parameters(tmp_path):
     assert "Traceback" not in proc.stderr()
     fault = [e for e in events if e["event"] == "fault"]
     assert len(fault) == 1 and str(path) in fault[0]["fault"] and "nominal" in fault[0]["fault"]
+    assert Path(fault[0]["moved_to"]).read_bytes() == BAD_STORES["huge"]        # moved aside, kept
     ready = [e for e in events if e["event"] == "ready"][0]
     assert ready["from_store"] is False and ready["model"] == DrivetrainModel().as_dict()
     assert ports == {"tcp_listen": [], "tcp": [], "udp": []}, ports
