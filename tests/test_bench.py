@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis", "store")
 
 
 @pytest.mark.slow
@@ -32,6 +32,7 @@ def test_quick_bench_emits_json(tmp_path):
             "fixed_costs", "breakdown"} <= set(res["decode"])
     assert res["decode"]["identical_csv"]["same"] is True
     assert "x_realtime" in res["plant"] and "s_per_start" in res["analysis"]
+    assert res["store"]["rows"] == 100_000 and {"p50", "p99", "max"} <= set(res["store"]["write_wall_ms"])
     if res["meta"]["multicast"]:
         assert {"timing", "startup", "ecu_rss_mb"} <= set(res["bus"])
         assert {"ecu", "udp", "ecu_max_ok_rate"} <= set(res["load"])

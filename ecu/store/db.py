@@ -1,5 +1,13 @@
-"""The ECU's store: one SQLite database (stdlib sqlite3, WAL, synchronous=FULL), one
-transaction per write.
+"""The ECU's store: one SQLite database (stdlib sqlite3, WAL), one transaction per write.
+
+Durability: WAL with synchronous=NORMAL (the default here): a committed write is in the WAL
+file before `record()` returns, so a killed ECU never loses it; a power loss or OS crash may
+lose the last commits (never the store's consistency).  synchronous=FULL (an fsync per write)
+is the option for that: its cost is the disk's fsync latency, 0.1-15 ms on the shared build
+machines, on the report tick (tools.bench --only store measures both).  The WAL is checked
+into the database (a checkpoint: an fsync or two) by a thread of the store's own, every
+CHECKPOINT_EVERY writes, so that no write waits for one; at close() SQLite checks it in and
+removes it.
 
 * `starts`: the append-only start history (triggers refuse UPDATE and DELETE), one row per
   start: its persistent start id (only increases, across ECU lives), time, status
@@ -24,6 +32,7 @@ import json
 import os
 import sqlite3
 import stat
+import threading
 import time
 from pathlib import Path
 
@@ -32,6 +41,7 @@ from .base import (LEARNED, StoreCorrupt, StoreError, StoreLocked, check_learned
                    finite, fsync_dir, keep_as)
 from .jsonv1 import read_json_store
 
+CHECKPOINT_EVERY = 100     # writes (~370 WAL pages, 1.5 MB); SQLite's own would be 1000 pages
 SCHEMA_VERSION = 2          # PRAGMA user_version; the JSON store was version 1
 APPLICATION_ID = 0x54454355     # PRAGMA application_id, "TECU": this program's database
 SQLITE_HEADER = b"SQLite format 3\x00"
@@ -212,18 +222,52 @@ def _json_row(start_id: int, entry: dict) -> tuple:
             json.dumps(reasons), *(finite(entry.get(k)) for k in LEARNED), json.dumps(report))
 
 
+class _Checkpointer(threading.Thread):
+    """Checks the WAL into the database when woken, on its own connection (sqlite3 releases
+    the GIL while SQLite works and waits for the disk: the ECU's tick goes on meanwhile)."""
+
+    def __init__(self, uri: str):
+        super().__init__(name="store-checkpoint", daemon=True)
+        self.uri, self.wake, self.stopping, self.errors = uri, threading.Event(), False, 0
+
+    def run(self) -> None:
+        conn = sqlite3.connect(self.uri, uri=True, isolation_level=None, timeout=1.0)
+        try:
+            while True:
+                self.wake.wait()
+                self.wake.clear()
+                if self.stopping:
+                    return
+                try:
+                    conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+                except sqlite3.Error:
+                    self.errors += 1        # the next one retries; close() checks everything in
+        finally:
+            conn.close()
+
+    def stop(self) -> None:
+        self.stopping = True
+        self.wake.set()
+        self.join()
+
+
 class Store:
     """The ECU's store at `path`: `load()` opens it (and must come first), `record()` /
     `record_aborted()` / `begin()` write one transaction each, `close()` releases it."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, synchronous: str = "NORMAL"):
+        if synchronous not in ("NORMAL", "FULL"):
+            raise ValueError(f"synchronous must be NORMAL or FULL, not {synchronous!r}")
         self.path = Path(path)
+        self.synchronous = synchronous
         self.learned: dict | None = None
         self.last_start_id = 0
         self.migrated_to: Path | None = None    # where an imported JSON store was kept
         self.migrated_starts = 0
         self.conn: sqlite3.Connection | None = None
         self.lock_fd: int | None = None
+        self.checkpointer: _Checkpointer | None = None
+        self.writes = 0
 
     # ---- opening ------------------------------------------------------------------------
     @property
@@ -322,13 +366,14 @@ class Store:
     def _open(self) -> None:
         _create_private(self.path)
         try:
-            conn = sqlite3.connect(_uri(self.path, "rw"), uri=True, isolation_level=None, timeout=0.0)
+            # busy timeout: only this store's own checkpointer and lock-free readers share the file
+            conn = sqlite3.connect(_uri(self.path, "rw"), uri=True, isolation_level=None, timeout=0.1)
         except sqlite3.Error as exc:
             raise StoreError(_sqlite_message(self.path, exc)[1]) from None
         self.conn = conn
         try:
             conn.execute("PRAGMA journal_mode=WAL")
-            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute(f"PRAGMA synchronous={self.synchronous}")
             fresh = conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0] == 0
             if fresh:
                 conn.executescript(f"BEGIN IMMEDIATE; {SCHEMA} INSERT INTO meta VALUES ('last_start_id', 0), "
@@ -345,12 +390,18 @@ class Store:
                 except StoreError as exc:
                     raise self._corrupt(f"{exc} (start {sid})") from None
             self.learned, self.last_start_id = learned, _last_start_id(conn)
+            conn.execute("PRAGMA wal_autocheckpoint = 0")        # the checkpointer's job
         except sqlite3.Error as exc:
             corrupt, message = _sqlite_message(self.path, exc)
             raise (self._corrupt(message) if corrupt else StoreError(message)) from None
+        self.checkpointer = _Checkpointer(_uri(self.path, "rw"))
+        self.checkpointer.start()
 
     def close(self) -> None:
         """Close the database (SQLite checkpoints and removes its -wal file) and the lock."""
+        if self.checkpointer is not None:
+            self.checkpointer.stop()
+            self.checkpointer = None
         if self.conn is not None:
             self.conn.close()
             self.conn = None
@@ -381,6 +432,9 @@ class Store:
             self.conn.execute("COMMIT")
         except sqlite3.Error as exc:
             raise StoreError(f"{self.path}: store write failed: {' '.join(str(exc).split())}") from None
+        self.writes += 1
+        if self.checkpointer is not None and self.writes % CHECKPOINT_EVERY == 0:
+            self.checkpointer.wake.set()
 
     def _bump(self, start_id: int):
         return ("UPDATE meta SET value = MAX(value, ?) WHERE key = 'last_start_id'", (start_id,))

@@ -8,7 +8,9 @@ Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start
 CWT vs PyWavelets), bus (output period and jitter seen by an independent listener process,
 drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
 drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
-``cantools decode``, on a generated candump log), analysis (a long log with many starts).
+``cantools decode``, on a generated candump log), analysis (a long log with many starts),
+store (one start's write into a 100,000-start SQLite store, p50/p99/max, as the ECU writes
+(WAL, synchronous=NORMAL) and with an fsync per write (FULL); its opening).
 
 Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
 and noisy, so compare within a run, not across runs.  The bus and load sections open
@@ -33,7 +35,7 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis", "store")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
@@ -47,7 +49,8 @@ def _config(args) -> dict:
             "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
             "udp_rates": () if quick else (64000, 96000),
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
-            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20}
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
+            "store_writes": 200 if quick else 2000}
 
 
 # --------------------------------------------------------------------------- sections
@@ -86,6 +89,11 @@ def run_decode(cfg, tmp):
 def run_analysis(cfg, tmp):
     from tools.bench.offline import offline_analysis
     return offline_analysis(tmp / "analysis", cfg["analysis_starts"])
+
+
+def run_store(cfg, tmp):
+    from tools.bench.store import store_write_cost
+    return store_write_cost(tmp / "store", cfg["store_writes"])
 
 
 NEEDS_BUS = {"bus", "load"}
@@ -192,6 +200,17 @@ def table(r: dict, cfg: dict) -> str:
         row("analysis", f"{an['tool']}", f"{an['starts']} starts: {x['wall_s']} s, {an['s_per_start']} s/start, "
             f"peak RSS {x['max_rss_mb']} MB, {x.get('reports')} reports")
         row("analysis", "python -m plant --log (writing that log)", f"{an['plant_log']['wall_s']} s for {an['log_frames']:,} frames")
+    st = r.get("store", {})
+    if "write_wall_ms" in st:
+        row("store", f"write one start at {st['rows']:,} rows ({st['writes']} writes, WAL, synchronous=NORMAL): "
+            "wall p50/p99/max",
+            _stats(st["write_wall_ms"]))
+        row("store", "  the same writes: CPU p50/p99/max", _stats(st["write_cpu_ms"]))
+        if "full_write_wall_ms" in st:
+            row("store", "  synchronous=FULL (an fsync per write): wall p50/p99/max; CPU p99",
+                _stats(st["full_write_wall_ms"]) + f"; {_f(st['full_write_cpu_ms']['p99'], ' ms', 3)}")
+        row("store", "open (lock, quick_check, learned view); history built with executemany; size",
+            f"{_f(st['open_s'], ' s', 3)}; {_f(st['build_s'], ' s')}; {_f(st['db_mb'], ' MB')}")
     p = r.get("plant", {})
     if "x_realtime" in p:
         row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
@@ -247,7 +266,7 @@ def main(argv=None) -> int:
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
     runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load,
-               "decode": run_decode, "analysis": run_analysis}
+               "decode": run_decode, "analysis": run_analysis, "store": run_store}
     try:
         for name in SECTIONS:
             if name not in args.sections:

@@ -65,6 +65,14 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     add("decode memory bounded (peak RSS full log <= 1.25 x quarter log + 10 MB)",
         full, full is not None and quarter is not None and full <= 1.25 * quarter + 10,
         small_run_judges=False)     # quick: a few MB of frames next to the interpreter's RSS
+    # CPU, as the issue measured the JSON store's (32-47 ms): on the shared 2-core machines the
+    # wall p99 also holds the times the OS ran another process (the table shows it, and FULL's)
+    v = get(r, "store", "write_cpu_ms", "p99")
+    rows = get(r, "store", "rows")
+    wall = get(r, "store", "write_wall_ms", "p99")
+    add("store write CPU p99 <= 2 ms at 100,000 history rows (as the ECU writes)", v,
+        v is not None and v <= 2.0 and rows is not None and rows >= 100_000,
+        f"wall p99 {wall} ms" if wall is not None else "")
     v = get(r, "plant", "x_realtime")
     add("plant >= 50x faster than real time", v, v is not None and v >= 50)
     return out
