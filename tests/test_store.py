@@ -417,3 +417,19 @@ def test_the_cli_help_and_usage_errors():
     assert p.returncode == 0 and "dump" in p.stdout and "export" in p.stdout
     p = _cli("export", "x.db", "--format", "xml")
     assert p.returncode == 2 and "error: argument --format: invalid choice" in p.stderr
+
+
+def test_the_ecu_imports_a_json_store_and_says_so(tmp_path):
+    path = tmp_path / "learned.json"
+    raw = _json_store(path)
+    p = _ecu("--store", str(path))
+    try:
+        migrated = json.loads(p.stdout.readline())
+        ready = json.loads(p.stdout.readline())
+    finally:
+        p.terminate()
+        p.communicate(timeout=30)
+    assert migrated["event"] == "store_migrated" and migrated["starts"] == 3, migrated
+    assert Path(migrated["json_kept_as"]).read_bytes() == raw
+    assert ready["event"] == "ready" and ready["from_store"] is True and ready["model"]["keq"] == 1590.0
+    assert p.returncode == 0 and read_store(path)["last_start_id"] == 3
