@@ -464,5 +464,9 @@ def test_ecu_killed_and_restarted_keeps_its_store(live, tmp_path):
         if accepted:
             assert learned == {k: pytest.approx(accepted[-1][k]) for k in PARAMS}
         assert (store.stat().st_mode & 0o777) == 0o600
-    print(f"\nECU lives: 3 (2 SIGKILL), starts reported {len(reported)}: ids {[r['start_id'] for r in reported]}")
+    time.sleep(0.2)
+    bus_ids = [int(v["StartId"]) for _, v in live.frames.get(dbc.ECU_LEARNED_PARAMS_1, [])]
+    print(f"\nECU lives: 3 (2 SIGKILL), starts reported {len(reported)}: ids {[r['start_id'] for r in reported]}, "
+          f"on the bus {bus_ids}")
     assert len(reported) >= 2
+    assert bus_ids == [r["start_id"] % 64 for r in reported]       # the bus StartId never repeats

@@ -175,8 +175,8 @@ def _check_schema(path, conn) -> None:
 
 
 def open_readonly(path) -> sqlite3.Connection:
-    """A read-only connection to the ECU store at `path` (no lock: WAL lets it read while an
-    ECU writes); StoreError if there is none."""
+    """A connection that only reads (query_only) the ECU store at `path`, without the lock
+    (WAL lets it read while an ECU writes); StoreError if there is none."""
     path = Path(path)
     if not check_path(path):
         raise StoreError(f"{path}: no such file")
@@ -189,6 +189,7 @@ def open_readonly(path) -> sqlite3.Connection:
     mode = "rw" if os.access(path, os.W_OK) and os.access(path.parent, os.W_OK) else "ro"
     try:
         conn = sqlite3.connect(_uri(path, mode), uri=True, isolation_level=None, timeout=1.0)
+        conn.execute("PRAGMA query_only = 1")
         _check_schema(path, conn)
     except sqlite3.Error as exc:
         raise StoreError(_sqlite_message(path, exc)[1]) from None
