@@ -236,8 +236,9 @@ class EcuService:
 
     def tick(self, now: float, send_at: float | None = None) -> None:
         """One tick: receive and estimate; send the cyclic frames at `send_at` (clock of `now`;
-        None: right away); then the deferred work (a finished start's analysis, its result
-        frames and store write), so that it never moves the cyclic frames."""
+        None: right away); then the deferred work (the store writes of starts begun or aborted
+        in this tick; a finished start's analysis, its store write, then its result frames), so
+        that it never moves the cyclic frames."""
         self._receive(now)
         self.waited_s = 0.0
         if send_at is not None:
