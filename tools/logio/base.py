@@ -13,7 +13,10 @@ import numpy as np
 CAN_ERR_FLAG = 0x20000000
 CAN_EFF_MASK = 0x1FFFFFFF
 KIND_DATA, KIND_ERROR, KIND_REMOTE, KIND_FD = 0, 1, 2, 3
-MAX_LINE = 4096            # longer candump lines are malformed
+MAX_LINE = 4096            # longer candump lines are malformed (a first line this long: not candump text)
+# python-can's text formats (.asc .csv .trc): a frame line is at most ~400 characters (an ASC CAN FD
+# frame of 64 bytes), comments and headers a few hundred; a longer line ends the log (LogError)
+MAX_TEXT_LINE = 1 << 16
 BLOCK = 1 << 20            # candump text is parsed in blocks of about this many bytes
 
 

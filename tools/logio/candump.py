@@ -14,7 +14,7 @@ from typing import Iterator
 import numpy as np
 
 from .base import (BLOCK, CAN_EFF_MASK, CAN_ERR_FLAG, DTYPES, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, MAX_LINE,
-                   FrameChunk, FrameCounts, make_chunk)
+                   FrameChunk, FrameCounts, LogError, make_chunk)
 
 
 _HEXCHARS = b"0123456789abcdefABCDEF"
@@ -319,8 +319,11 @@ def _parse_block(buf: bytes, counts: FrameCounts, source: str) -> FrameChunk:
 
 
 def read_candump(stream, counts: FrameCounts, source: str) -> Iterator[FrameChunk]:
+    """Chunks of the candump text in ``stream``, read in blocks: an over-long or binary line is
+    counted as malformed and skipped, but a first line longer than MAX_LINE is not candump text
+    (a line-less file, a binary log under a ``.log`` name): LogError, before the rest is read."""
     read = getattr(stream, "read1", stream.read)
-    carry, skipping = b"", False
+    carry, skipping, first = b"", False, True
     while True:
         block = read(BLOCK)
         if not block:
@@ -333,6 +336,9 @@ def read_candump(stream, counts: FrameCounts, source: str) -> Iterator[FrameChun
         buf = carry + block
         j = buf.rfind(b"\n")
         carry = buf[j + 1:]
+        if first and len(buf) > MAX_LINE and buf.find(b"\n", 0, MAX_LINE + 1) < 0:
+            raise LogError(source, f"no line end in the first {MAX_LINE + 1} bytes: not candump text")
+        first = first and j < 0
         if len(carry) > MAX_LINE:
             counts.malformed_lines += 1
             carry, skipping = b"", True

@@ -26,14 +26,19 @@ Frame semantics, per row of a :class:`FrameChunk`:
   0x800, as candump prints them; standard IDs above 0x7FF are malformed.
 
 Malformed candump lines (including lines over :data:`tools.logio.base.MAX_LINE` bytes and binary junk) are
-counted in :attr:`FrameCounts.malformed_lines` and skipped; blank lines are ignored.  A
-binary log that python-can fails on yields the frames read before the failure, then raises
-:class:`LogError`; a BLF shorter than its header says adds a line to ``LogSource.warnings``.
-Memory stays bounded: candump text is parsed in 1 MiB blocks, everything is chunked.
+counted in :attr:`FrameCounts.malformed_lines` and skipped; blank lines are ignored; a first
+line over MAX_LINE bytes is not candump text (LogError at once).  A log that python-can fails
+on yields the frames read before the failure, then raises :class:`LogError`; a BLF shorter
+than its header says adds a line to ``LogSource.warnings``.  Memory stays bounded: candump text
+is parsed in 1 MiB blocks, python-can's text readers (``.asc .csv .trc``) get their lines
+through :class:`tools.logio.textlines.BoundedLines` (a line over
+:data:`tools.logio.base.MAX_TEXT_LINE` characters ends the log with LogError), everything is
+chunked.
 """
 from __future__ import annotations
 
 import gzip
+import locale
 import os
 import sys
 from pathlib import Path
@@ -44,6 +49,7 @@ import numpy as np
 from .base import (COLS, KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, FrameChunk, FrameCounts, LogError,
                    make_chunk)
 from .candump import read_candump
+from .textlines import BoundedLines, LineTooLong
 
 _PYCAN = (".asc", ".blf", ".csv", ".db", ".trc")
 _GZIPPABLE = (".asc", ".blf", ".csv", ".log", ".trc")
@@ -104,9 +110,25 @@ def _message_kind(m) -> int:
     return KIND_REMOTE if m.is_remote_frame else KIND_DATA
 
 
+_TEXT_READERS = {".asc": "ASCReader", ".csv": "CSVReader", ".trc": "TRCReader"}
+
+
 def _open_pycan(path: Path):
     import can
 
+    fmt = _log_format(path)
+    if fmt in _TEXT_READERS:              # python-can's own reader on bounded lines
+        encoding = locale.getpreferredencoding(False)      # what can.LogReader opens them with
+        try:
+            stream = (gzip.open(path, "rt", encoding=encoding) if path.suffix.lower() == ".gz"
+                      else open(path, encoding=encoding))
+        except OSError as exc:
+            raise LogError(path, f"cannot open: {exc.strerror or exc}") from exc
+        try:
+            return getattr(can, _TEXT_READERS[fmt])(BoundedLines(stream))
+        except Exception as exc:  # noqa: BLE001
+            stream.close()
+            raise LogError(path, _reason(exc, 0)) from exc
     if path.suffix.lower() == ".blf":
         from .blfcheck import check_blf
 
@@ -142,8 +164,7 @@ def _read_pycan(path: Path, size: int, warnings: list[str]) -> Iterator[FrameChu
     except Exception as exc:  # noqa: BLE001
         if cols[0]:
             yield _chunk_from_lists(cols, longs, path)
-        raise LogError(path, f"corrupt or unsupported content after frame {total}: "
-                             f"{type(exc).__name__}: {exc}") from exc
+        raise LogError(path, _reason(exc, total)) from exc
     finally:
         try:
             reader.stop()
@@ -155,6 +176,12 @@ def _read_pycan(path: Path, size: int, warnings: list[str]) -> Iterator[FrameChu
     if path.suffix.lower() == ".blf" and declared and declared > path.stat().st_size:
         warnings.append(f"{path}: truncated BLF: header says {declared} bytes, "
                         f"file has {path.stat().st_size}; frames after the cut are lost")
+
+
+def _reason(exc: Exception, frames: int) -> str:
+    if isinstance(exc, LineTooLong):
+        return f"{exc}; {frames} frames read before it"
+    return f"corrupt or unsupported content after frame {frames}: {type(exc).__name__}: {exc}"
 
 
 def _chunk_from_lists(cols, longs, path) -> FrameChunk:
@@ -273,10 +300,15 @@ def iter_can_messages(sources, stdin=None) -> Iterator["can.Message"]:  # noqa: 
     for src in expand_sources(sources):
         if src != "-" and not hasattr(src, "read") and _log_format(src) != ".log":
             reader = _open_pycan(src)
+            n = 0
             try:
-                yield from reader
+                for n, m in enumerate(reader, 1):
+                    yield m
             except Exception as exc:  # noqa: BLE001
-                raise LogError(src, f"{type(exc).__name__}: {exc}") from exc
+                raise LogError(src, _reason(exc, n) if isinstance(exc, LineTooLong)
+                               else f"{type(exc).__name__}: {exc}") from exc
+            finally:
+                reader.stop()
             continue
         for chunk in LogSource([src], chunk_size=65536, stdin=stdin):
             ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
