@@ -64,7 +64,13 @@ class DrivetrainModel:
             if f.name == "chain":
                 continue
             v = getattr(self, f.name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ModelError(f"{f.name}: expected a finite number, got {v!r}")
+            try:
+                finite = math.isfinite(v)
+            except OverflowError:             # an int beyond any float (a 4000-digit literal)
+                raise ModelError(f"{f.name}: {_short(v)} is beyond any float") from None
+            if not finite:
                 raise ModelError(f"{f.name}: expected a finite number, got {v!r}")
             if v < 0 or (v == 0 and f.name in self.LEARNED + ("damper_stiffness_stage1", "damper_stiffness_stage2")):
                 raise ModelError(f"{f.name}: must be > 0, got {v!r}")
@@ -136,8 +142,46 @@ class DrivetrainModel:
 
 MAX_FILE_BYTES = 1 << 20
 
+# The physical range of each configured value (inclusive; unit as in DrivetrainModel): wide
+# enough for any road drivetrain, narrow enough that no value reaches a float's limits in the
+# observer (keq = 5e-324 divided by zero, keq = 1e308 sent 0.0 as a valid estimate).
+#   real drivetrains: the independent simulator (../shared/foreign-sim) Keq 200-2000, J_ISG
+#   0.01-0.1, J_ICE 0.05-0.5, i 1.8-2.7, damper K 600-2300, θd 0.08, θg 0-0.0175; our plant 1586,
+#   0.088, 0.38, 2.1, K 1410/1600, θd 0.08, θg 0.0175, C 1.7, δ 0.003.
+RANGES = {
+    # Keq and the damper's stages: 10 N·m/rad puts the mode of 0.05 kg·m² inertias near 3 Hz,
+    # 1e5 near 230 Hz, beyond any CAN speed signal's Nyquist frequency
+    "keq": (10.0, 1e5),
+    "damper_stiffness_stage1": (10.0, 1e5),
+    "damper_stiffness_stage2": (10.0, 1e5),
+    "gear_ratio": (0.2, 10.0),            # ISG : crank speed; belt drives 1.8-2.7, on the crank 1
+    "inertia_isg": (1e-4, 10.0),          # kg·m², a small rotor to a heavy-duty ISG with pulley
+    "inertia_ice": (1e-3, 10.0),          # kg·m², a small engine to a truck diesel with flywheel
+    "backlash_angle": (0.0, 0.2),         # rad, half gap; 0.2 rad = 11° of play
+    "damper_limit_angle": (0.0, 1.5),     # rad; a dual-mass flywheel's arc springs travel ≤ ~60°
+    "damper_damping": (0.0, 1e3),         # N·m·s/rad; critical for Keq 1e5, J 10 is ~2000
+    "isg_damping": (0.0, 1.0),            # N·m·s/rad; 1.0 is 314 N·m of drag at 3000 rpm
+}
+
+
+def _short(v) -> str:
+    text = f"{v:.10g}" if isinstance(v, float) else repr(v)
+    return text if len(text) <= 40 else f"{text[:12]}…({len(text)} digits)"
+
+
+def check_ranges(model: DrivetrainModel, source: str = "model") -> DrivetrainModel:
+    """`model`, or ModelError naming `source`, the key, the value and its range (RANGES)."""
+    for name, (lo, hi) in RANGES.items():
+        v = getattr(model, name)
+        if not lo <= v <= hi:
+            raise ModelError(f"{source}: {name} = {_short(v)} is outside its physical range "
+                             f"{lo:g} … {hi:g}")
+    return model
+
 
 def model_from_dict(data: dict, source: str = "model") -> DrivetrainModel:
+    """A DrivetrainModel from a mapping of its fields (missing ones: the defaults), each within
+    its physical range (RANGES); ModelError names `source` and the key."""
     if not isinstance(data, dict):
         raise ModelError(f"{source}: expected a JSON object")
     names = {f.name for f in fields(DrivetrainModel)}
@@ -145,9 +189,10 @@ def model_from_dict(data: dict, source: str = "model") -> DrivetrainModel:
     if unknown:
         raise ModelError(f"{source}: unknown key(s) {', '.join(unknown)}")
     try:
-        return DrivetrainModel(**data)
+        model = DrivetrainModel(**data)
     except ModelError as exc:
         raise ModelError(f"{source}: {exc}") from None
+    return check_ranges(model, source)
 
 
 def load_model(path: str | Path) -> DrivetrainModel:

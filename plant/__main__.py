@@ -34,6 +34,7 @@ from .summary import describe, plain
 
 DEFAULT_CYCLE_MS = 10.0   # DBC GenMsgCycleTime of EngineData / IsgData / PlantTruth
 EXIT_USAGE = 2
+MAX_PAUSE_S = 3600.0      # --idle / --initial-rest: an hour between starts (1e308 s with --log never ended)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -75,10 +76,11 @@ def check_args(args) -> None:
                          f"{DEFAULT_STEP_S * 1e3:g} ms")
     if args.starts < 1:
         raise UsageError(f"--starts {args.starts}: must be ≥ 1")
-    for name in ("idle", "speed_noise_rpm", "isg_disturbance_nm", "initial_rest"):
+    for name, top in (("idle", MAX_PAUSE_S), ("initial_rest", MAX_PAUSE_S),
+                      ("speed_noise_rpm", 1e4), ("isg_disturbance_nm", 1e4)):
         value = getattr(args, name)
-        if value is not None and not value >= 0.0:   # also rejects NaN
-            raise UsageError(f"--{name.replace('_', '-')} {value}: must be ≥ 0")
+        if value is not None and not 0.0 <= value <= top:   # also rejects NaN
+            raise UsageError(f"--{name.replace('_', '-')} {value}: must be 0 … {top:g}")
 
 
 def emit(event: dict) -> None:

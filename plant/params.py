@@ -101,12 +101,51 @@ class PlantParams:
         return {"drivetrain": asdict(self.drivetrain), "scenario": asdict(self.scenario)}
 
 
-_POSITIVE = {"J1", "J2", "J3", "J4", "J5", "J6", "K12", "K23_stage1", "K23_stage2", "K34",
-             "K45", "K56", "gear_ratio", "damper_limit_angle", "idle_speed_rpm",
-             "ramp_time_s", "isg_torque_limit_nm", "settle_time_s", "isg_release_time_s"}
+# The physical range of every parameter (inclusive; units as above): wide enough for any road
+# drivetrain, narrow enough that no value reaches a float's limits or runs for ever (scenario
+# durations of 1e308 s with --log never ended).  Real drivetrains: the independent simulator
+# (../shared/foreign-sim) J1 0.05-0.11, J2 0.002-0.04, J3 1e-4-0.005, J4 2e-4-0.017, J5 3e-5-0.001,
+# J6 0.016-0.03, K12 6e4, K23 600-2300, K34 160-7300, K45 5e4, K56 1.5e4, C 0.3-2, i 1.8-2.7,
+# θd 0.08, θg 0-0.0175; ours as the defaults above.
+_INERTIA = (1e-6, 10.0)        # kg·m²: a gear's own inertia to a truck engine with its flywheel
+_SHAFT = (10.0, 1e8)           # N·m/rad: the softest shaft seen 160, our stiff ones 1e6
+_DAMPER = (10.0, 1e5)          # N·m/rad: damper stages (as the ECU's ecu.model.RANGES)
+_DAMPING = (0.0, 1e3)          # N·m·s/rad between two masses (critical for 1e5 and 10 kg·m²: ~2000)
+_DURATION = (0.0, 60.0)        # s: a start-up's phase lasts seconds; a minute bounds every run
+_GAIN = (0.0, 1e4)             # controller gains, N·m per rad/s or per rad
+_TORQUE = (0.0, 1e4)           # N·m: engine and ISG torques (ours ≤ 200)
+RANGES = {
+    "drivetrain": {
+        **dict.fromkeys(("J1", "J2", "J3", "J4", "J5", "J6"), _INERTIA),
+        **dict.fromkeys(("K12", "K34", "K45", "K56"), _SHAFT),
+        "K23_stage1": _DAMPER, "K23_stage2": _DAMPER,
+        **dict.fromkeys(("C12", "C23", "C34", "C45", "C56"), _DAMPING),
+        "Ce1": (0.0, 1.0), "Ce6": (0.0, 1.0),   # absolute dampings; 1.0: 314 N·m at 3000 rpm
+        "gear_ratio": (0.2, 10.0),               # belt drives 1.8-2.7, on the crank 1
+        "damper_limit_angle": (1e-3, 1.5),       # rad; dual-mass flywheel arc springs ≤ ~60°
+        "backlash_angle": (0.0, 0.2),            # rad, half gap; 11° of play
+    },
+    "scenario": {
+        "idle_speed_rpm": (100.0, 8000.0),
+        "ramp_time_s": (1e-3, 60.0), "isg_release_time_s": (1e-3, 60.0), "settle_time_s": (1e-3, 60.0),
+        **dict.fromkeys(("fuel_on_delay_s", "stop_time_s", "rest_time_s", "firing_rise_time_s"), _DURATION),
+        "isg_torque_lag_s": (0.0, 1.0),          # a current loop's lag: ms, not seconds
+        "isg_torque_limit_nm": (1.0, 1e4),
+        **dict.fromkeys(("isg_speed_kp", "isg_speed_ki", "idle_kp", "idle_ki"), _GAIN),
+        **dict.fromkeys(("drag_torque_nm", "compression_amplitude_nm", "compression_4th_nm",
+                         "firing_pulsation_nm"), _TORQUE),
+        "drag_viscous_nms": (0.0, 100.0),
+        "initial_crank_angle_rad": (-4 * math.pi, 4 * math.pi),     # one 4-stroke cycle either way
+    },
+}
 
 
-def _build(cls, data, where: str):
+def _short(value) -> str:
+    text = f"{value:.10g}" if isinstance(value, float) else repr(value)
+    return text if len(text) <= 40 else f"{text[:12]}…({len(text)} digits)"
+
+
+def _build(cls, data, where: str, ranges: dict):
     if not isinstance(data, dict):
         raise ParamsError(f"{where}: expected a table of keys, got {type(data).__name__}")
     names = {f.name for f in fields(cls)}
@@ -117,13 +156,15 @@ def _build(cls, data, where: str):
     for name, value in data.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ParamsError(f"{where}.{name}: expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:                 # an int beyond any float (a 4000-digit literal)
+            raise ParamsError(f"{where}.{name}: {_short(value)} is beyond any float") from None
         if not math.isfinite(value):
             raise ParamsError(f"{where}.{name}: must be finite, got {value!r}")
-        if name in _POSITIVE and value <= 0:
-            raise ParamsError(f"{where}.{name}: must be > 0, got {value!r}")
-        if name not in _POSITIVE and value < 0 and not name.startswith("initial"):
-            raise ParamsError(f"{where}.{name}: must be ≥ 0, got {value!r}")
+        lo, hi = ranges[name]
+        if not lo <= value <= hi:
+            raise ParamsError(f"{where}.{name} = {_short(value)} is outside its physical range {lo:g} … {hi:g}")
         values[name] = value
     return cls(**values)
 
@@ -131,8 +172,9 @@ def _build(cls, data, where: str):
 def params_from_dict(data: dict, source: str = "params", require_all: bool = False) -> PlantParams:
     """Validate a parameter mapping {"drivetrain": {...}, "scenario": {...}}.
 
-    Missing keys take the defaults unless `require_all`; unknown keys, non-numbers and
-    non-positive inertias/stiffnesses raise ParamsError naming the key.
+    Missing keys take the defaults unless `require_all`; unknown keys, non-numbers and values
+    outside their physical range (RANGES) raise ParamsError naming the file, the key, the value
+    and the range.
     """
     if not isinstance(data, dict):
         raise ParamsError(f"{source}: expected a table with 'drivetrain' and/or 'scenario'")
@@ -146,7 +188,7 @@ def params_from_dict(data: dict, source: str = "params", require_all: bool = Fal
             missing = sorted({f.name for f in fields(cls)} - set(given))
             if missing:
                 raise ParamsError(f"{source}: {section}: missing key(s) {', '.join(missing)}")
-        parts[section] = _build(cls, given, f"{source}: {section}")
+        parts[section] = _build(cls, given, f"{source}: {section}", RANGES[section])
     dt = parts["drivetrain"]
     if dt.K23_stage2 < dt.K23_stage1:
         raise ParamsError(f"{source}: drivetrain.K23_stage2 must be ≥ K23_stage1")
