@@ -15,7 +15,7 @@ from pathlib import Path
 import cantools
 
 __all__ = [
-    "DBC_PATH", "DbcError", "load", "cycle_time_s", "require_messages",
+    "DBC_PATH", "DbcError", "load", "cycle_time_s", "check_input_cycles", "require_messages",
     "EcuState", "FaultFlag", "CONTRACT", "E2E_MESSAGES", "CRC", "ALIVE_COUNTER",
     "ENGINE_DATA", "ISG_DATA", "PLANT_TRUTH", "ECU_TORQUE_ESTIMATE",
     "ECU_RESONANCE", "ECU_RESONANCE_BAND", "ECU_LEARNED_PARAMS_1",
@@ -129,10 +129,34 @@ def _message(db, message_name: str):
         raise DbcError(f"DBC has no message {message_name!r}") from None
 
 
+MAX_CYCLE_MS = 10000           # the contract's own GenMsgCycleTime definition (INT 0 10000)
+# an input's cycle: 0.5 ms is the plant's integration step and about the time two 8-byte frames
+# take on a 1 Mbit/s bus; beyond 50 ms (20 Hz) the damper mode (10-25 Hz) is past Nyquist
+INPUT_CYCLE_MS = (0.5, 50.0)
+
+
 def cycle_time_s(db, message_name: str) -> float | None:
-    """GenMsgCycleTime of a message in seconds; None for event (non-periodic) messages."""
+    """GenMsgCycleTime of a message in seconds; None for event (non-periodic) messages (0 or no
+    attribute).  DbcError for a negative or absurd one (above MAX_CYCLE_MS)."""
     ms = _message(db, message_name).cycle_time
-    return ms / 1000.0 if ms else None
+    if not ms:
+        return None
+    if isinstance(ms, bool) or not isinstance(ms, (int, float)) or not 0 < ms <= MAX_CYCLE_MS:
+        raise DbcError(f"DBC message {message_name}: GenMsgCycleTime {ms!r} ms: must be a cycle of "
+                       f"0 … {MAX_CYCLE_MS} ms (0: an event message)")
+    return ms / 1000.0
+
+
+def check_input_cycles(db, names: Iterable[str] = E2E_MESSAGES) -> None:
+    """The ECU's input messages need a cycle time within INPUT_CYCLE_MS (the sequence step of
+    their alive counters is one cycle): DbcError naming the message and its value otherwise."""
+    lo, hi = INPUT_CYCLE_MS
+    for name in names:
+        seconds = cycle_time_s(db, name)
+        if seconds is None or not lo <= seconds * 1000.0 <= hi:
+            given = "none (0: an event message)" if seconds is None else f"{seconds * 1000.0:g} ms"
+            raise DbcError(f"DBC message {name}: GenMsgCycleTime {given}: an input of the ECU needs "
+                           f"its cycle time, {lo:g} … {hi:g} ms")
 
 
 def require_messages(db, names: Iterable[str] | Mapping[str, Iterable[str]] | None = None) -> None:

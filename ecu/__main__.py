@@ -74,6 +74,7 @@ def run(args) -> int:
     db = dbc.load(args.dbc)
     try:        # what the ECU receives and sends, checked before the bus is opened
         dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
+        dbc.check_input_cycles(db)
     except dbc.DbcError as exc:
         raise dbc.DbcError(f"DBC file {args.dbc or dbc.DBC_PATH}: {exc}") from None
     if args.identify and args.params:

@@ -119,3 +119,146 @@ def test_text_reader_line_limit_is_exact(tmp_path):
     bad.write_text(lines[0] + "x" * (MAX_TEXT_LINE + 1) + "\n" + "".join(lines[1:]))
     with pytest.raises(LogError, match="line 2 is longer"):
         list(LogSource([bad]))
+
+
+# ---- parameter ranges --------------------------------------------------------------------
+
+FOREIGN = ROOT.parent / "shared" / "foreign-sim"
+HUGE_INT = "9" * 4000                   # a JSON integer beyond any float
+
+
+@pytest.mark.parametrize("key,text", [
+    ("keq", "5e-324"), ("keq", "1e308"), ("keq", HUGE_INT), ("keq", "5"),
+    ("gear_ratio", "100"), ("inertia_isg", "1e-9"), ("inertia_ice", "50"), ("backlash_angle", "1.0"),
+    ("damper_limit_angle", "3.2"), ("damper_stiffness_stage1", "1e7"), ("damper_damping", "1e6"),
+    ("isg_damping", "5"),
+])
+def test_ecu_parameter_outside_its_range_names_file_key_value_and_range(tmp_path, key, text):
+    from ecu.model import ModelError, load_model
+
+    path = tmp_path / "model.json"
+    path.write_text(f'{{"{key}": {text}}}')
+    with pytest.raises(ModelError) as info:
+        load_model(path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: {key}") and len(msg) < 200, msg
+    assert (f"= {float(text):.10g} is outside its physical range" in msg) or "beyond any float" in msg, msg
+
+
+def test_ecu_ranges_cover_the_real_drivetrains():
+    import json
+
+    from ecu.model import RANGES, DrivetrainModel, check_ranges, model_from_dict
+    from tools.paper.foreign import informed_params
+
+    assert set(RANGES) == {f for f in DrivetrainModel().as_dict() if f != "chain"}
+    check_ranges(DrivetrainModel())
+    truths = sorted(FOREIGN.glob("*.truth.json"))
+    if not truths:
+        pytest.skip(f"no foreign-sim logs at {FOREIGN}")
+    for path in truths:
+        truth = json.loads(path.read_text())
+        for off in (0.8, 1.0, 1.2):
+            model_from_dict(informed_params(truth, off), str(path))
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("drivetrain", "J1", HUGE_INT), ("drivetrain", "J5", "1e-9"), ("drivetrain", "K12", "1e12"),
+    ("drivetrain", "gear_ratio", "0"), ("drivetrain", "backlash_angle", "0.5"),
+    ("scenario", "settle_time_s", "1e308"), ("scenario", "rest_time_s", "1e6"),
+    ("scenario", "idle_speed_rpm", "1e5"), ("scenario", "initial_crank_angle_rad", "-100"),
+])
+def test_plant_parameter_outside_its_range_is_one_error_line(tmp_path, section, key, value):
+    from plant.params import ParamsError, load_params
+
+    path = tmp_path / "plant.json"
+    path.write_text(f'{{"{section}": {{"{key}": {value}}}}}')
+    with pytest.raises(ParamsError) as info:
+        load_params(path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: {section}.{key}") and len(msg) < 200, msg
+    assert "physical range" in msg or "beyond any float" in msg, msg
+    proc = subprocess.run([sys.executable, "-m", "plant", "--params", str(path), "--log", str(tmp_path / "x.log")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and one_error_line(proc.stderr, path) == f"error: {msg}"
+
+
+def test_plant_ranges_cover_the_real_drivetrains():
+    import dataclasses
+    import json
+
+    from plant.params import RANGES, Drivetrain, PlantParams, Scenario, params_from_dict
+
+    for section, cls in (("drivetrain", Drivetrain), ("scenario", Scenario)):
+        assert set(RANGES[section]) == {f.name for f in dataclasses.fields(cls)}
+    assert params_from_dict(PlantParams().to_dict(), require_all=True) == PlantParams()
+    names = {"K23_1": "K23_stage1", "K23_2": "K23_stage2", "theta_d": "damper_limit_angle",
+             "theta_g": "backlash_angle"}
+    truths = sorted(FOREIGN.glob("*.truth.json"))
+    if not truths:
+        pytest.skip(f"no foreign-sim logs at {FOREIGN}")
+    fields = {f.name for f in dataclasses.fields(Drivetrain)}
+    for path in truths:
+        p6 = json.loads(path.read_text())["params_6dof"]
+        drivetrain = {names.get(k, k): v for k, v in p6.items() if names.get(k, k) in fields}
+        assert len(drivetrain) >= 20
+        params_from_dict({"drivetrain": drivetrain}, str(path))
+
+
+@pytest.mark.parametrize("flag", ["--idle", "--initial-rest"])
+def test_plant_pause_of_1e308_s_is_refused(tmp_path, flag):
+    proc = subprocess.run([sys.executable, "-m", "plant", flag, "1e308", "--log", str(tmp_path / "x.log")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "must be 0" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_analyze_params_error_is_one_line_naming_the_file(tmp_path):
+    path = tmp_path / "model.json"
+    path.write_text(f'{{"inertia_ice": {HUGE_INT}}}')
+    log = tmp_path / "empty.log"
+    log.write_text("(1.0) can0 123#01\n")
+    rc, err, _ = run_cli("tools.analyze", str(log), "--params", str(path), "-q")
+    assert rc == 2 and "inertia_ice" in one_error_line(err, path)
+
+
+# ---- DBC cycle times ---------------------------------------------------------------------
+
+def dbc_with_isg_cycle(tmp_path: Path, ms: int) -> Path:
+    text = dbc.DBC_PATH.read_text(encoding="utf-8")
+    assert 'BA_ "GenMsgCycleTime" BO_ 257 10;' in text
+    path = tmp_path / f"cycle{ms}.dbc"
+    path.write_text(text.replace('BA_ "GenMsgCycleTime" BO_ 257 10;', f'BA_ "GenMsgCycleTime" BO_ 257 {ms};'),
+                    encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize("ms", [-10, 100_000_000])
+def test_negative_or_absurd_cycle_time_is_a_dbc_error(tmp_path, ms):
+    from ecu.frames import InputDecoder
+
+    db = dbc.load(dbc_with_isg_cycle(tmp_path, ms))
+    with pytest.raises(dbc.DbcError, match=f"IsgData: GenMsgCycleTime {ms} ms"):
+        dbc.cycle_time_s(db, dbc.ISG_DATA)
+    with pytest.raises(dbc.DbcError, match="IsgData: GenMsgCycleTime"):     # was: "negative dimensions"
+        InputDecoder(db)
+
+
+@pytest.mark.parametrize("ms", [-10, 0, 100, 100_000_000])
+def test_analyze_with_a_bad_input_cycle_is_one_error_line(tmp_path, ms):
+    path = dbc_with_isg_cycle(tmp_path, ms)
+    log = tmp_path / "one.log"
+    log.write_text("(1.0) can0 123#01\n")
+    rc, err, _ = run_cli("tools.analyze", str(log), "--dbc", str(path), "-q")
+    assert rc == 2 and "IsgData: GenMsgCycleTime" in one_error_line(err, path), err
+
+
+def test_input_cycles_of_the_contract_are_valid():
+    dbc.check_input_cycles(dbc.load())
+    assert dbc.cycle_time_s(dbc.load(), dbc.ECU_RESONANCE) is None      # an event message
+
+
+def test_ecu_refuses_a_bad_input_cycle_before_opening_the_bus(tmp_path):
+    path = dbc_with_isg_cycle(tmp_path, 0)      # -i virtual: in-process, had it started at all
+    proc = subprocess.run([sys.executable, "-m", "ecu", "--dbc", str(path), "-i", "virtual", "-c", "x"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "IsgData: GenMsgCycleTime none" in one_error_line(proc.stderr, path)

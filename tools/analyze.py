@@ -213,6 +213,12 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
     from tools.logio.readers import LogSource, expand_sources
     db = load_db(dbc)
     contract, roles = resolve_roles(db, dict(mapping or {}), dict(units or {}))
+    if contract:                # the ECU's own decoder reads the inputs' cycle from the DBC
+        import dbc as contract_dbc
+        try:
+            contract_dbc.check_input_cycles(db)
+        except contract_dbc.DbcError as exc:
+            raise UsageError(f"{dbc if dbc is not None and not hasattr(dbc, 'messages') else 'DBC'}: {exc}") from None
     if identify is None:        # blind where nothing describes the drivetrain: another DBC, no params
         identify = params is None and dbc is not None and not contract
     analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms,
