@@ -52,7 +52,7 @@ def analyse_arrays(t, engine_speed, motor_speed, motor_torque, model: Drivetrain
     if not cycle > 0 or np.max(np.abs(steps / cycle - 1.0)) > 0.01:
         raise ValueError("t: the samples must be uniform in time (increasing, equal intervals within 1 %)")
     pipe = EcuPipeline(model=model or DrivetrainModel(), analysis_config=config or AnalysisConfig(),
-                       learn=learn)
+                       learn=learn, keep_reports=None)
     pipe.set_input_cycle(cycle)
     lost_e, lost_i = ~np.isfinite(engine), ~(np.isfinite(isg) & np.isfinite(torque))
     prev = None

@@ -91,6 +91,10 @@ class EcuPipeline:
     # True: a finished start's analysis waits for complete_analysis() (the ECU's tick runs it
     # after its cyclic sends); False: feed() runs it and returns the report at once
     defer_analysis: bool = False
+    # the last reports kept in `reports` (a ring): the live ECU sends each start's results and
+    # stores its learned values, then needs the report no more; each holds its window (~12 KB:
+    # kept for ever, +11.8 KB per start).  None keeps every report (offline analysis of a log).
+    keep_reports: int | None = 16
 
     def __post_init__(self):
         self.eskf = Eskf(self.model, self.tuning)
@@ -98,7 +102,9 @@ class EcuPipeline:
         self.state = EcuState.WAITING_FOR_START
         self.faults = FaultFlag.NONE
         self.start_id = 0
-        self.reports: list[StartReport] = []
+        if self.keep_reports is not None and self.keep_reports < 1:
+            raise ValueError("keep_reports must be None or >= 1")
+        self.reports: deque[StartReport] = deque(maxlen=self.keep_reports)
         self._initialised = False
         self._clock = 0.0
         self._flank = 0.0

@@ -262,3 +262,42 @@ def test_ecu_refuses_a_bad_input_cycle_before_opening_the_bus(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "ecu", "--dbc", str(path), "-i", "virtual", "-c", "x"],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "IsgData: GenMsgCycleTime none" in one_error_line(proc.stderr, path)
+
+
+# ---- the ECU's retained reports ----------------------------------------------------------
+
+def test_live_pipeline_keeps_a_ring_of_reports():
+    from ecu.pipeline import EcuPipeline
+    from tools.bench.memory import run_starts
+
+    assert EcuPipeline().keep_reports == 16
+    res = run_starts(20)
+    assert res["reports"] == 20 and res["retained_reports"] == 16
+    with pytest.raises(ValueError):
+        EcuPipeline(keep_reports=0)
+
+
+def test_peak_rss_stays_flat_over_many_starts():
+    """The ring against every report kept (what the ECU did: +11.8 KB per start, for ever)."""
+    from tools.bench.memory import rss_over_starts
+
+    ring, every = rss_over_starts(200), rss_over_starts(200, None)
+    print(f"\nring: {ring}\nevery report: {every}")
+    # the current RSS: the peak can sit on a transient of the set-up for the first few MB
+    assert every["retained_reports"] == 200 and every["rss_growth_mb"] > 1.5      # the measurement sees it
+    assert ring["retained_reports"] == 16 and ring["rss_growth_mb"] < 1.0 and ring["growth_mb"] < 1.0
+
+
+def test_offline_analysis_still_returns_every_start(tmp_path):
+    from plant.__main__ import main as plant_main
+    from tools.analyze import analyze_logs
+
+    log = tmp_path / "many.log"
+    with open(os.devnull, "w") as null:
+        old, sys.stdout = sys.stdout, null
+        try:
+            assert plant_main(["--log", str(log), "--starts", "20", "--idle", "0.3"]) == 0
+        finally:
+            sys.stdout = old
+    result = analyze_logs(log)
+    assert [s.start_id for s in result.starts] == list(range(1, 21))

@@ -120,7 +120,7 @@ def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.
     from ecu.analysis import AnalysisConfig
     if vpo < 1 or not 1.0 <= tick_ms <= 1000.0:
         raise UsageError("--vpo must be >= 1 and --tick-ms between 1 and 1000")
-    return Recorder(model=model, learn=learn, identify=identify,
+    return Recorder(model=model, learn=learn, identify=identify, keep_reports=None,     # every start of the log
                     analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=vpo))
 
 

@@ -9,6 +9,7 @@ into its API results, its table and its JSON.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections import Counter
 
@@ -122,7 +123,7 @@ class Analyzer:
         self._aborted(self.pipe.abort(self.pipe.last_t or 0.0, "the log ended during the start"))
         truth = self.roles.get("damper_torque_true")
         ts, vals = cols[truth.message.name] if truth else (None, {})
-        for report in self.pipe.reports[first:]:
+        for report in itertools.islice(self.pipe.reports, first, None):
             window = report.window
             true = aligned_truth(window, ts, vals[truth.name]) if truth else None
             t = truth_of(window, true, self.pipe.analysis_config) if truth else None

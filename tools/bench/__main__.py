@@ -8,7 +8,8 @@ Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start
 CWT vs PyWavelets), bus (output period and jitter seen by an independent listener process,
 drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
 drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
-``cantools decode``, on a generated candump log), analysis (a long log with many starts).
+``cantools decode``, on a generated candump log), analysis (a long log with many starts),
+memory (an in-process ECU pipeline's peak RSS over 1,000 starts).
 
 Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
 and noisy, so compare within a run, not across runs.  The bus and load sections open
@@ -33,7 +34,7 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis", "memory")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
@@ -47,7 +48,8 @@ def _config(args) -> dict:
             "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
             "udp_rates": () if quick else (64000, 96000),
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
-            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20}
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
+            "memory_starts": 40 if quick else 1000}
 
 
 # --------------------------------------------------------------------------- sections
@@ -86,6 +88,11 @@ def run_decode(cfg, tmp):
 def run_analysis(cfg, tmp):
     from tools.bench.offline import offline_analysis
     return offline_analysis(tmp / "analysis", cfg["analysis_starts"])
+
+
+def run_memory(cfg, tmp):
+    from tools.bench.memory import rss_over_starts
+    return rss_over_starts(cfg["memory_starts"])
 
 
 NEEDS_BUS = {"bus", "load"}
@@ -192,6 +199,12 @@ def table(r: dict, cfg: dict) -> str:
         row("analysis", f"{an['tool']}", f"{an['starts']} starts: {x['wall_s']} s, {an['s_per_start']} s/start, "
             f"peak RSS {x['max_rss_mb']} MB, {x.get('reports')} reports")
         row("analysis", "python -m plant --log (writing that log)", f"{an['plant_log']['wall_s']} s for {an['log_frames']:,} frames")
+    mem = r.get("memory", {})
+    if "peak_rss_mb_at_end" in mem:
+        row("memory", f"ECU pipeline peak RSS after 10 / {mem['starts']:,} starts (ring of "
+            f"{mem['keep_reports']} reports)", f"{mem['peak_rss_mb_after_10']} / {mem['peak_rss_mb_at_end']} MB: "
+            f"+{mem['growth_mb']} MB, {mem['growth_kb_per_start']} KB per start (current RSS "
+            f"+{mem.get('rss_growth_mb')} MB); {mem['wall_s']} s")
     p = r.get("plant", {})
     if "x_realtime" in p:
         row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
@@ -247,7 +260,7 @@ def main(argv=None) -> int:
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
     runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load,
-               "decode": run_decode, "analysis": run_analysis}
+               "decode": run_decode, "analysis": run_analysis, "memory": run_memory}
     try:
         for name in SECTIONS:
             if name not in args.sections:

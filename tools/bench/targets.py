@@ -65,6 +65,10 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     add("decode memory bounded (peak RSS full log <= 1.25 x quarter log + 10 MB)",
         full, full is not None and quarter is not None and full <= 1.25 * quarter + 10,
         small_run_judges=False)     # quick: a few MB of frames next to the interpreter's RSS
+    v, n = get(r, "memory", "growth_mb"), get(r, "memory", "starts")
+    # quick: 40 starts cannot show a growth of a few hundred bytes per start
+    add("ECU peak RSS flat: after 1,000 starts within 2 MB of after 10", v, v is not None and v <= 2.0,
+        "" if n is None or n >= 1000 else f"over {n:,} starts, not 1,000", small_run_judges=False)
     v = get(r, "plant", "x_realtime")
     add("plant >= 50x faster than real time", v, v is not None and v >= 50)
     return out
