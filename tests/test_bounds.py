@@ -18,14 +18,19 @@ ROOT = Path(__file__).resolve().parents[1]
 TEXT_FORMATS = (".log", ".asc", ".csv", ".trc")
 RSS_LIMIT_MB = 200
 
-# The CLI in a child of its own: its peak RSS from getrusage, and an address-space guard
-# (RLIMIT_DATA 1 GiB) so that an unbounded reader fails with MemoryError instead of eating
-# the machine (before the fix: 4.1 GiB for a 2 GB .asc/.csv, over 6 GiB for a .trc).
+# The CLI in a child of its own: its peak RSS, and an address-space guard (RLIMIT_DATA 1 GiB)
+# so that an unbounded reader fails with MemoryError instead of eating the machine (before the
+# fix: 4.1 GiB for a 2 GB .asc/.csv, over 6 GiB for a .trc).  The peak is the child's VmHWM, not
+# getrusage's ru_maxrss: Linux keeps that across exec, so it starts at the forking pytest's RSS
+# (318.8 MB in the full suite).
 CHILD = """
 import importlib, resource, sys
 resource.setrlimit(resource.RLIMIT_DATA, (1 << 30, 1 << 30))
-rc = importlib.import_module(sys.argv[1]).main(sys.argv[2:])
-print("maxrss_kb", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+try:
+    rc = importlib.import_module(sys.argv[1]).main(sys.argv[2:])
+finally:
+    with open("/proc/self/status") as f:
+        print("maxrss_kb", next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")))
 sys.exit(rc)
 """
 

@@ -3,8 +3,8 @@
 A fresh interpreter (so that nothing else this run did is in its RSS) feeds an in-process
 EcuPipeline, exactly as the live ECU configures it, the samples of one simulated start
 (plant.simulate: rest, crank, fire, idle, stop) again and again on a running clock, and reads
-its peak RSS (getrusage's ru_maxrss) and its current RSS (/proc/self/statm) after the 10th
-start and after the last.  The target
+its peak RSS (VmHWM; getrusage's ru_maxrss would start at the forking process's peak) and its
+current RSS (/proc/self/statm) after the 10th start and after the last.  The target
 (issue 17): the peak after 1,000 starts within 2 MB of the peak after 10.  Each start is
 analysed and learned from as live; the retained reports are the pipeline's ring
 (EcuPipeline.keep_reports); with keep_reports=None (every report kept, as tools.analyze does
@@ -35,7 +35,6 @@ def start_block():
 def run_starts(starts: int, keep_reports: int | None = 16) -> dict:
     """In this process: feed `starts` starts; peak RSS (MB) after FIRST_CHECKPOINT and at the end."""
     import gc
-    import resource
     import time
 
     from ecu.pipeline import EcuPipeline
@@ -45,8 +44,11 @@ def run_starts(starts: int, keep_reports: int | None = 16) -> dict:
     span = block[-1][0] - block[0][0] + 0.01
     pipe = EcuPipeline(keep_reports=keep_reports)
     pipe.set_input_cycle(0.01)
-    peak = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     page_mb = os.sysconf("SC_PAGE_SIZE") / 2.0 ** 20
+
+    def peak():                 # VmHWM (MB): getrusage's ru_maxrss keeps the parent's peak across exec
+        with open("/proc/self/status") as f:
+            return next(int(line.split()[1]) for line in f if line.startswith("VmHWM:")) / 1024.0
 
     def now():                  # the current RSS (MB): a transient peak at set-up cannot hide growth
         with open("/proc/self/statm") as f:
