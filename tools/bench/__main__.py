@@ -10,7 +10,8 @@ drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_
 drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
 ``cantools decode``, on a generated candump log), analysis (a long log with many starts),
 store (one start's write into a 100,000-start SQLite store, p50/p99/max, as the ECU writes
-(WAL, synchronous=NORMAL) and with an fsync per write (FULL); its opening).
+(WAL, synchronous=NORMAL) and with an fsync per write (FULL); its opening),
+memory (an in-process ECU pipeline's peak RSS over 1,000 starts).
 
 Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
 and noisy, so compare within a run, not across runs.  The bus and load sections open
@@ -35,7 +36,7 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis", "store")
+SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis", "store", "memory")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
@@ -51,7 +52,8 @@ def _config(args) -> dict:
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
             "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
             "secoc_frames": 2_000 if quick else 20_000, "secoc_repeat": 3 if quick else 7,
-            "store_writes": 200 if quick else 2000}
+            "store_writes": 200 if quick else 2000,
+            "memory_starts": 40 if quick else 1000}
 
 
 # --------------------------------------------------------------------------- sections
@@ -97,6 +99,11 @@ def run_analysis(cfg, tmp):
 def run_store(cfg, tmp):
     from tools.bench.store import store_write_cost
     return store_write_cost(tmp / "store", cfg["store_writes"])
+
+
+def run_memory(cfg, tmp):
+    from tools.bench.memory import rss_over_starts
+    return rss_over_starts(cfg["memory_starts"])
 
 
 NEEDS_BUS = {"bus", "load"}
@@ -222,6 +229,12 @@ def table(r: dict, cfg: dict) -> str:
                 _stats(st["full_write_wall_ms"]) + f"; {_f(st['full_write_cpu_ms']['p99'], ' ms', 3)}")
         row("store", "open (lock, quick_check, learned view); history built with executemany; size",
             f"{_f(st['open_s'], ' s', 3)}; {_f(st['build_s'], ' s')}; {_f(st['db_mb'], ' MB')}")
+    mem = r.get("memory", {})
+    if "peak_rss_mb_at_end" in mem:
+        row("memory", f"ECU pipeline peak RSS after 10 / {mem['starts']:,} starts (ring of "
+            f"{mem['keep_reports']} reports)", f"{mem['peak_rss_mb_after_10']} / {mem['peak_rss_mb_at_end']} MB: "
+            f"+{mem['growth_mb']} MB, {mem['growth_kb_per_start']} KB per start (current RSS "
+            f"+{mem.get('rss_growth_mb')} MB); {mem['wall_s']} s")
     p = r.get("plant", {})
     if "x_realtime" in p:
         row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
@@ -277,7 +290,8 @@ def main(argv=None) -> int:
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
     runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load,
-               "decode": run_decode, "analysis": run_analysis, "store": run_store}
+               "decode": run_decode, "analysis": run_analysis, "store": run_store,
+               "memory": run_memory}
     try:
         for name in SECTIONS:
             if name not in args.sections:

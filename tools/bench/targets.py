@@ -73,6 +73,10 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     add("store write CPU p99 <= 2 ms at 100,000 history rows (as the ECU writes)", v,
         v is not None and v <= 2.0 and rows is not None and rows >= 100_000,
         f"wall p99 {wall} ms" if wall is not None else "")
+    v, n = get(r, "memory", "growth_mb"), get(r, "memory", "starts")
+    # quick: 40 starts cannot show a growth of a few hundred bytes per start
+    add("ECU peak RSS flat: after 1,000 starts within 2 MB of after 10", v, v is not None and v <= 2.0,
+        "" if n is None or n >= 1000 else f"over {n:,} starts, not 1,000", small_run_judges=False)
     v = get(r, "plant", "x_realtime")
     add("plant >= 50x faster than real time", v, v is not None and v >= 50)
     return out
