@@ -78,6 +78,8 @@ class FaultFlag(enum.IntFlag):
     NO_RESONANCE = 1 << 6
     INPUT_RANGE = 1 << 7
     INPUT_FRAMES_LOST = 1 << 8          # an input alive counter skipped (frames lost on the bus)
+    INPUT_CONFLICT = 1 << 9             # two senders on one input ID (interleaved alive counters)
+    INPUT_FLOOD = 1 << 10               # an input ID above 3x its cycle rate (shed before decoding)
 
 
 class DbcError(ValueError):

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import dbc
 from dbc import e2e
 
+from .input_guard import FLOOD_FACTOR, FLOOD_WINDOW_S, MIN_CYCLE_S, PHASE_GAIN, PHASE_WINDOW, ConflictMonitor, RateMonitor
 from .sample import Sample
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
@@ -65,12 +66,19 @@ class _Stream:
     last_t: float | None = None        # timestamp of the last accepted frame
     candidate: tuple | None = None     # (counter, t) of a rejected out-of-sequence frame
     intervals: list = None             # first frame intervals per counter step (cycle measurement)
+    speed: str = ""                    # the speed signal (a flood's candidates are judged on it)
+    last_data: bytes = b""             # payload of the last accepted frame (a duplicate is no conflict)
+    last_speed: float | None = None
+    prev_speed: float | None = None
+    conflict: ConflictMonitor = None
+    rate: RateMonitor = None
 
     def reset(self):
         self.counter.reset()
         self.seq = -1
         self.last_t = None
         self.candidate = None
+        self.last_speed = self.prev_speed = None
 
 
 class InputDecoder:
@@ -93,7 +101,9 @@ class InputDecoder:
         for name in self.INPUTS:
             msg = self.db.get_message_by_name(name)
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
-            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta))
+            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
+                                                 speed="EngineSpeed" if name == dbc.ENGINE_DATA else "IsgSpeed",
+                                                 conflict=ConflictMonitor(), rate=RateMonitor())
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
         self._ignored_ids = {m.frame_id for m in self.db.messages} - set(self.streams)
@@ -133,6 +143,15 @@ class InputDecoder:
             else:
                 self._reject("unknown_id")
             return False
+        t = float(msg.timestamp)
+        if math.isfinite(t):                    # the flood gate, before the CRC and the decoding
+            rate = stream.rate
+            if rate.over(t, FLOOD_FACTOR * FLOOD_WINDOW_S / (self.cycle_s if self.cycle_measured else MIN_CYCLE_S)):
+                return self._flooded_frame(stream, msg, t, now)
+            if rate.grid_t is not None:         # the flood is over: its last slot goes in first
+                if rate.slot is not None:
+                    self._close_slot(stream)
+                rate.grid_t = None
         data = bytes(msg.data)
         if len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
@@ -154,10 +173,12 @@ class InputDecoder:
             self._reject("counter_invalid")
             return False
         if status is e2e.E2EStatus.REPEATED:
+            stream.conflict.note(data != stream.last_data)     # other data: a second sender
             self._reject("counter_repeated")
             return False
         step = None                             # sequence step; None: (re)start
         if status is e2e.E2EStatus.WRONG_SEQUENCE:
+            stream.conflict.note(True)
             stream.counter.last_counter = previous          # not adopted from one frame
             cand, stream.candidate = stream.candidate, (counter, t)
             if cand is None or (counter - cand[0]) % e2e.COUNTER_MODULO != 1 or t - cand[1] < 0.5 * self.cycle_s:
@@ -181,7 +202,15 @@ class InputDecoder:
                 stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
                 self._reject("range")
                 return False
+        if step is not None:
+            stream.conflict.note(False)
+        stream.last_data = data
+        return self._commit(stream, t, values, step, now)
+
+    def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
+        """An accepted frame into its stream's sequence and the pending slots."""
         stream.candidate = None
+        stream.prev_speed, stream.last_speed = stream.last_speed, values.get(stream.speed)
         if step is None or stream.seq < 0:
             # (re)start of this stream: sequence continued from the time since its last frame
             if stream.seq < 0 or stream.last_t is None:
@@ -204,6 +233,74 @@ class InputDecoder:
             del pending[min(pending)]
             self.counts["pending_overflow"] += 1
         return True
+
+    # ---- a flooded ID (ecu.input_guard) ------------------------------------------------
+    def _flooded_frame(self, stream: _Stream, msg, t: float, now) -> bool:
+        """A frame of a flooded ID: shed unless it is a candidate for the followed sender's
+        next slot; the best candidate goes in once its slot is over."""
+        rate, cycle = stream.rate, self.cycle_s
+        if rate.slot is not None and t > rate.grid_t + (rate.slot[0] + PHASE_WINDOW) * cycle:
+            self._close_slot(stream)
+        if stream.last_t is None or stream.counter.last_counter is None:
+            self._reject("flood")               # no sender followed yet: nothing to keep
+            return False
+        if rate.grid_t is None:
+            rate.grid_t = stream.last_t
+        phase = (t - rate.grid_t) / cycle
+        n = round(phase)
+        if n < 1 or abs(phase - n) > PHASE_WINDOW:
+            self._reject("flood")               # off the followed sender's grid: shed unread
+            return False
+        data = bytes(msg.data)
+        counter = data[1] & 0x0F if len(data) == 8 else -1
+        if msg.dlc != 8 or counter != (stream.counter.last_counter + n) % e2e.COUNTER_MODULO or \
+                msg.is_extended_id or not e2e.check_crc(stream.frame_id, data):
+            self._reject("flood")
+            return False
+        try:
+            values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
+        except Exception:
+            self._reject("flood")
+            return False
+        for name, value in values.items():
+            lo, hi = stream.signals.get(name, (None, None))
+            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+                self._reject("flood")
+                return False
+        last, prev = stream.last_speed, stream.prev_speed
+        speed = values.get(stream.speed, 0.0)
+        predicted = last if last is not None else speed
+        if last is not None and prev is not None:
+            predicted = last + n * (last - prev)
+        # the speed's continuation first (0.5 rpm resolution steps), then the slot's time
+        score = (round(abs(speed - predicted) / 0.5), abs(phase - n))
+        slot = rate.slot
+        if slot is None or n < slot[0] or (n == slot[0] and score < slot[1]):
+            rate.slot = [n, score, t, counter, values, now, (slot[6] + 1) if slot and slot[0] == n else 1]
+        else:
+            slot[6] += 1
+        return False
+
+    def _close_slot(self, stream: _Stream) -> None:
+        """The chosen candidate of the flood's slot goes in; the others were shed."""
+        rate = stream.rate
+        n, _, t, counter, values, now, candidates = rate.slot
+        rate.slot = None
+        self.rejected["flood"] += candidates - 1
+        rate.grid_t += n * self.cycle_s
+        rate.grid_t += PHASE_GAIN * (t - rate.grid_t)
+        stream.counter.last_counter = counter
+        self._commit(stream, t, values, n, now)
+
+    @property
+    def conflicts(self) -> list[str]:
+        """Input messages with two senders on their ID now (InputConflict)."""
+        return [s.name for s in self.streams.values() if s.conflict.active]
+
+    @property
+    def floods(self) -> list[str]:
+        """Input messages flooded now (InputFlood)."""
+        return [s.name for s in self.streams.values() if s.rate.flooded]
 
     def _measure_cycle(self) -> None:
         got = [sorted(s.intervals or []) for s in (self._engine, self._isg)]
@@ -316,4 +413,6 @@ class InputDecoder:
                 "ignored": self.counts["ignored"], "unpaired": self.counts["unpaired"],
                 "lost_frames": self.lost_frames, "resyncs": self.counts["resync"],
                 "counter_restarts": self.counts["counter_restart"], "rejected": dict(self.rejected),
+                "conflicts_raised": sum(s.conflict.raised for s in self.streams.values()),
+                "floods_raised": sum(s.rate.raised for s in self.streams.values()),
                 "rejected_total": self.rejected_total}

@@ -90,6 +90,7 @@ class EcuService:
         self.skipped_ticks = 0       # slots given up after an overrun (their frames are not sent)
         self.reports = 0
         self.timed_out: set[str] = set()
+        self.distrusted: dict[str, str] = {}     # fault line text -> since (two senders, a flood)
         self.stop_requested = False
         self.tick_cost_s: list[float] = []
         self.tick_cpu_s: list[float] = []       # CPU time of each tick (this thread)
@@ -155,7 +156,7 @@ class EcuService:
 
     def _status_signals(self) -> dict:
         p = self.pipeline
-        state = EcuState.FAULT if self.timed_out else p.state
+        state = EcuState.FAULT if self.timed_out or self.distrusted else p.state
         return {
             "EcuState": int(state), "FaultFlags": int(self.fault_flags()),
             "RejectedFrames": min(self.decoder.rejected_total, SATURATE_16),
@@ -174,6 +175,10 @@ class EcuService:
             flags |= FaultFlag.INPUT_RANGE
         if self.decoder.lost_frames:
             flags |= FaultFlag.INPUT_FRAMES_LOST
+        if self.decoder.conflicts:
+            flags |= FaultFlag.INPUT_CONFLICT
+        if self.decoder.floods:
+            flags |= FaultFlag.INPUT_FLOOD
         return flags
 
     # ---- events ------------------------------------------------------------------------
@@ -209,7 +214,8 @@ class EcuService:
     def _send_cyclic(self) -> None:
         """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
         # blind (--identify) before the first start identified a model: the ESKF runs on a placeholder
-        valid = 0 if self.timed_out or not self.pipeline.estimating or self.pipeline.model_source == "blind" else 1
+        valid = 0 if self.timed_out or self.distrusted or not self.pipeline.estimating or \
+            self.pipeline.model_source == "blind" else 1
         self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
                                              "DisturbanceEst": self.pipeline.eskf.disturbance,
                                              "EstimateValid": valid})
@@ -259,6 +265,7 @@ class EcuService:
             if n % 64 == 63:                    # a backlog (a stalled tick) is fed as it drains, so
                 self._feed(decoder.pop_samples())   # the pending frames stay few and none is lost
         self._feed(decoder.pop_samples())
+        self._watch_inputs()
         late = set(decoder.timed_out(now))
         for name in sorted(late - self.timed_out):
             silent = now - decoder.last_rx[name]
@@ -278,6 +285,23 @@ class EcuService:
         if late and not self.pipeline.in_progress:
             self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
         self.timed_out = late
+
+    def _watch_inputs(self) -> None:
+        """Two senders on an input ID or a flood (ecu.input_guard): a fault line when it begins,
+        `fault_cleared` when it ends; a start during it is not learned (EcuPipeline.taint)."""
+        now = {f"{name} input conflict": "two senders on one ID (interleaved alive counters)"
+               for name in self.decoder.conflicts}
+        now.update({f"{name} input flood": "frames above 3x the input's rate, shed before decoding"
+                    for name in self.decoder.floods})
+        for fault in sorted(set(now) - set(self.distrusted)):
+            self.emit({"event": "fault", "fault": fault, "t": self.pipeline.last_t, "detail": now[fault],
+                       "frames": self.decoder.summary()["rejected"]})
+        for fault in sorted(set(self.distrusted) - set(now)):
+            self.emit({"event": "fault_cleared", "fault": fault, "t": self.pipeline.last_t})
+        self.distrusted = now
+        if now:
+            self.pipeline.taint(f"{', '.join(sorted(now))} during the start: its inputs are not trusted "
+                                "(a second sender with valid CRCs?), nothing learned from it")
 
     def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
             cpu_clock=time.thread_time) -> int:

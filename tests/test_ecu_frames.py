@@ -251,8 +251,14 @@ def test_forged_frames_between_genuine_ones_change_nothing(db):
                 msgs.append(frame(m.arbitration_id, payload(db, name, k + 50, counter=counter), m.timestamp + 1e-4))
             msgs.append(frame(m.arbitration_id, bytes([m.data[0] ^ 0xFF]) + bytes(m.data[1:]), m.timestamp + 2e-4))
     samples = run(dec, msgs)
-    assert samples == clean
-    assert dec.rejected == {"counter_sequence": 240, "counter_repeated": 120, "counter_invalid": 120, "crc": 120}
+    # six frames per cycle on each input ID is a flood (ecu.input_guard, above 3x the cycle rate):
+    # from the 9th cycle on they are shed before the CRC, the genuine ones still go in (the last
+    # one waits in its slot for a later frame); before that each is rejected for its own reason
+    assert samples == clean[:-1]
+    assert dec.floods == [dbc.ENGINE_DATA, dbc.ISG_DATA] and dec.conflicts == [dbc.ENGINE_DATA, dbc.ISG_DATA]
+    assert set(dec.rejected) == {"counter_sequence", "counter_repeated", "counter_invalid", "crc", "flood"}
+    assert dec.rejected["counter_sequence"] == 2 * dec.rejected["crc"] and dec.rejected["flood"] > 400
+    assert dec.counts["accepted"] + dec.rejected_total + 4 == len(msgs)     # 4: in the two open slots
 
 
 def test_jitter_does_not_change_dt_or_pairing(db):
