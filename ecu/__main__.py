@@ -37,6 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-ms", type=float, default=20.0, help="tick period in ms (default 20)")
     p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters (fixed-parameter ESKF)")
     p.add_argument("--vpo", type=int, default=15, help="CWT voices per octave (default 15, as the paper)")
+    p.add_argument("--gear-ratio-tolerance", type=float, default=0.3, metavar="PCT",
+                   help="a learned gear ratio more than PCT %% off the nominal one is quarantined, not "
+                        "learned (default 0.3: i is a design datum; 0 turns the check off)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
@@ -64,6 +67,7 @@ def run(args) -> int:
     from .analysis import AnalysisConfig
     from .model import DrivetrainModel, load_model
     from .pipeline import EcuPipeline
+    from .plausibility import JUMP_PARAMS, Plausibility
     from .service import EcuService
     from .store import Store, StoreError
 
@@ -71,6 +75,8 @@ def run(args) -> int:
         raise ValueError("--max-starts must be ≥ 1")
     if not 1.0 <= args.tick_ms <= 1000.0:
         raise ValueError("--tick-ms must be between 1 and 1000")
+    if not 0.0 <= args.gear_ratio_tolerance <= 100.0:
+        raise ValueError("--gear-ratio-tolerance must be between 0 and 100 (%)")
     db = dbc.load(args.dbc)
     try:        # what the ECU receives and sends, checked before the bus is opened
         dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
@@ -84,6 +90,7 @@ def run(args) -> int:
             model = identify.placeholder()
     except RecursionError:      # json/tomllib on absurdly nested input (ecu.model lets it through)
         raise ValueError(f"{args.params}: not a valid parameter file: nested too deeply") from None
+    nominal_ratio = None if args.identify else model.gear_ratio      # the design datum, before the store
     store = None
     from_store = False
     if args.store:
@@ -95,8 +102,13 @@ def run(args) -> int:
         except StoreError as exc:
             print(json.dumps({"event": "fault", "fault": f"{exc}; using the nominal parameters"}), flush=True)
             store = Store(args.store)
+    tolerance = args.gear_ratio_tolerance / 100.0 or None
     pipeline = EcuPipeline(model=model, learn=not args.no_learn, identify=args.identify and not from_store,
-                           analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo))
+                           analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=args.vpo),
+                           plausibility=Plausibility(gear_ratio_tolerance=tolerance), nominal_gear_ratio=nominal_ratio)
+    if store is not None:       # the start-to-start check continues on the stored accepted sets
+        pipeline.seed_history([{k: h.get(k) for k in JUMP_PARAMS} for h in store.history
+                               if h.get("params_accepted") is True])
     if from_store:
         pipeline.model_source = "learned"
     bus = open_bus(args)

@@ -18,6 +18,7 @@ from .analysis import AnalysisConfig, StartAnalysis, Window, analyse
 from .identify import identify, reestimate, with_learned
 from .eskf import Eskf, EskfTuning
 from .model import DrivetrainModel
+from .plausibility import Plausibility, gear_ratio_reason, jump_reason
 from .sample import Sample
 from .startup import StartConfig, StartDetector
 
@@ -91,6 +92,10 @@ class EcuPipeline:
     # True: a finished start's analysis waits for complete_analysis() (the ECU's tick runs it
     # after its cyclic sends); False: feed() runs it and returns the report at once
     defer_analysis: bool = False
+    # learned sets beyond physics are quarantined (ecu.plausibility): i against the design value
+    # (the nominal model's; None: this model's, none in blind mode), start-to-start jumps
+    plausibility: Plausibility = field(default_factory=Plausibility)
+    nominal_gear_ratio: float | None = None
 
     def __post_init__(self):
         self.eskf = Eskf(self.model, self.tuning)
@@ -112,6 +117,20 @@ class EcuPipeline:
         # identified or learned (StartReport.model_source)
         self.model_source = "blind" if self.identify else "nominal"
         self.assumptions: tuple = ()
+        if self.nominal_gear_ratio is None and not self.identify:
+            self.nominal_gear_ratio = self.model.gear_ratio
+        self.learned_history: list[dict] = []   # accepted learned sets, oldest first
+        self._taint = None          # why the start in progress must not be learned (input conflict)
+
+    def seed_history(self, sets) -> None:
+        """Earlier accepted learned sets (a store's history, oldest first) for the jump check."""
+        self.learned_history = [dict(s) for s in sets][-self.plausibility.history:]
+
+    def taint(self, reason: str) -> None:
+        """The inputs of the start in progress (or awaiting analysis) are not to be trusted
+        (two senders on one ID, a flood): its report says why, nothing is learned from it."""
+        if (self.detector.in_progress or self._finished is not None) and self._taint is None:
+            self._taint = reason
 
     # ------------------------------------------------------------------------------------
     def set_input_cycle(self, cycle_s: float) -> None:
@@ -196,6 +215,7 @@ class EcuPipeline:
             # either flank: let the filter relocate the twist anywhere across the gap
             self.eskf.widen_twist(2.0 * self.model.backlash_angle)
             self.start_id += 1
+            self._taint = None
             self.state = EcuState.START_IN_PROGRESS
             self.faults &= ~FaultFlag.START_ABORTED
             keep = max(1, round(self.start_config.pre_trigger_s / cycle)) + 1
@@ -222,6 +242,7 @@ class EcuPipeline:
 
     def _abort(self, t, reason):
         self._window = None
+        self._taint = None
         self.state = EcuState.WAITING_FOR_START
         self.faults |= FaultFlag.START_ABORTED
         return StartAborted(self.start_id, t, reason)
@@ -244,6 +265,7 @@ class EcuPipeline:
                         filled_isg=(np.array(cols[7], int) & FILLED_ISG) > 0,
                         spring_torque=np.array(cols[9]))
         before, source = self.model, self.model_source
+        tainted = self._taint
         if source == "blind":
             # the estimate ran on a placeholder: identify a first model from this start's samples,
             # then run its ESKF again on that model before the analysis (ecu.identify)
@@ -275,10 +297,11 @@ class EcuPipeline:
                     result = replace(result, learning=replace(result.learning, accepted=False, reason=why),
                                      natural_frequency_hz=math.nan, damping_ratio=math.nan,
                                      reasons=result.reasons + (f"learning rejected: {why}",))
-                if self.learn:            # the next start's ESKF runs on it at least
+                if self.learn and tainted is None:      # the next start's ESKF runs on it at least
                     self._use(found.model, "identified", cycle)
         else:
             result = analyse(window, before, self.analysis_config)
+        result = self._quarantine(result, tainted)
         after = before
         self.faults &= ~(FaultFlag.NO_RESONANCE | FaultFlag.LEARNING_REJECTED)
         if result.resonance.reason is not None:
@@ -294,6 +317,23 @@ class EcuPipeline:
         self.reports.append(report)
         self.state = EcuState.REPORTED
         return report
+
+    def _quarantine(self, result, tainted: str | None):
+        """The analysis with its learned set rejected where the inputs were not trusted or the
+        set jumps beyond physics (ecu.plausibility); an accepted set joins the history."""
+        self._taint = None
+        lr = result.learning
+        why = tainted
+        if why is None and lr.accepted:
+            why = gear_ratio_reason(lr.gear_ratio, self.nominal_gear_ratio, self.plausibility) or \
+                jump_reason(lr.params(), lr.std_errors, self.learned_history, self.plausibility)
+        if why is None:
+            if lr.accepted:
+                self.learned_history = (self.learned_history + [lr.params()])[-self.plausibility.history:]
+            return result
+        learning = replace(lr, accepted=False, reason=why) if lr.accepted else lr
+        return replace(result, learning=learning, natural_frequency_hz=math.nan, damping_ratio=math.nan,
+                       reasons=result.reasons + (f"learning rejected: {why}",))
 
     def _use(self, model: DrivetrainModel, source: str, cycle: float) -> None:
         """The ESKF runs on `model` from the next sample on."""

@@ -54,7 +54,8 @@ def test_learning_from_20_percent_off(live, tmp_path):
     params = tmp_path / "off.json"
     params.write_text(json.dumps(off))
     store = tmp_path / "store.json"
-    ecu = live.ecu("--max-starts", "2", "--params", str(params), "--store", str(store))
+    # the paper's premise, all four off, i included: the ECU's design-datum check on i is off
+    ecu = live.ecu("--max-starts", "2", "--params", str(params), "--store", str(store), "--gear-ratio-tolerance", "0")
     live.plant("--starts", "2", "--idle", "0.5")
     first = ecu.wait_for("report", 30)
     second = ecu.wait_for("report", 30, predicate=lambda e: e["start_id"] == 2)

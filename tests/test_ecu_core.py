@@ -11,6 +11,7 @@ from ecu.sample import Sample
 from ecu.learning import two_dof_mode
 from ecu.model import DrivetrainModel
 from ecu.pipeline import EcuPipeline, StartAborted, StartReport
+from ecu.plausibility import Plausibility
 from ecu.startup import StartConfig, StartDetector
 from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import PlantParams, with_drivetrain, with_scenario
@@ -74,8 +75,8 @@ def test_paper_eq25_is_not_the_eigenfrequency_of_eq6():
     assert two_dof_mode(keq, i, j_isg, j_ice)[0] == pytest.approx(model.natural_frequency_hz, rel=1e-9)
 
 
-def _pipeline_run(params, model, starts=1, ts=0.01, noise=Disturbances(), idle=0.4):
-    pipe = EcuPipeline(model=model, cycle_s=ts)
+def _pipeline_run(params, model, starts=1, ts=0.01, noise=Disturbances(), idle=0.4, **pipeline):
+    pipe = EcuPipeline(model=model, cycle_s=ts, **pipeline)
     events = []
     for k, s in enumerate(simulate(params, starts=starts, idle_s=idle, cycle_s=ts, disturbances=noise)):
         q = lambda v, r: float(np.round(v / r) * r)
@@ -111,7 +112,9 @@ def test_learning_does_not_depend_on_the_nominal_model():
     """20 % wrong nominal parameters give the same learned set as the right ones."""
     params = PlantParams()
     good = [e for e in _pipeline_run(params, DrivetrainModel()) if isinstance(e, StartReport)][0]
-    bad = [e for e in _pipeline_run(params, DrivetrainModel().scaled(1.2, 1.2, 1.2, 1.2))
+    # (i 20 % off too: the ECU's design-datum check on i, ecu.plausibility, is off for this one)
+    bad = [e for e in _pipeline_run(params, DrivetrainModel().scaled(1.2, 1.2, 1.2, 1.2),
+                                    plausibility=Plausibility(gear_ratio_tolerance=None))
            if isinstance(e, StartReport)][0]
     assert bad.analysis.learning.accepted
     # same rows; only the stage-1 weight ρ = Keq₁/Keq₂ starts from the nominal Keq (measured 4e-6)

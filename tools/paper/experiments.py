@@ -17,6 +17,7 @@ from ecu.analysis import AnalysisConfig
 from ecu.eskf import EskfTuning
 from ecu.model import DrivetrainModel
 from ecu.pipeline import EcuPipeline, StartReport
+from ecu.plausibility import Plausibility
 from ecu.sample import Sample
 from plant.model import drivetrain_mode, reduce_to_2dof
 from plant.params import PlantParams
@@ -60,10 +61,14 @@ class StartResult:
 def run_starts(params: PlantParams, model: DrivetrainModel | None = None, starts: int = 1,
                cycle_s: float = 0.01, disturbances: Disturbances = Disturbances(),
                tuning: EskfTuning = EskfTuning(), config: AnalysisConfig = AnalysisConfig(),
-               learn: bool = True, idle_s: float = 0.4) -> list[StartResult]:
-    """Simulate `starts` starts and run the ECU pipeline; one StartResult per analysed start."""
+               learn: bool = True, idle_s: float = 0.4,
+               plausibility: Plausibility = Plausibility(gear_ratio_tolerance=None)) -> list[StartResult]:
+    """Simulate `starts` starts and run the ECU pipeline; one StartResult per analysed start.
+    The paper learns i like the other three (Table 3 starts all four 20 % off), so by default
+    the gear ratio is not held to the nominal model's (ecu.plausibility; the ECU's default is)."""
     model = model or observer_model(params)
-    pipe = EcuPipeline(model=model, tuning=tuning, analysis_config=config, learn=learn, cycle_s=cycle_s)
+    pipe = EcuPipeline(model=model, tuning=tuning, analysis_config=config, learn=learn, cycle_s=cycle_s,
+                       plausibility=plausibility)
     q = lambda v, r: float(np.round(v / r) * r)
     rows, results = [], []
     for k, s in enumerate(simulate(params, starts=starts, idle_s=idle_s, cycle_s=cycle_s,
