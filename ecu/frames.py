@@ -66,19 +66,18 @@ class _Stream:
     last_t: float | None = None        # timestamp of the last accepted frame
     candidate: tuple | None = None     # (counter, t) of a rejected out-of-sequence frame
     intervals: list = None             # first frame intervals per counter step (cycle measurement)
-    speed: str = ""                    # the speed signal (a flood's candidates are judged on it)
     last_data: bytes = b""             # payload of the last accepted frame (a duplicate is no conflict)
-    last_speed: float | None = None
-    prev_speed: float | None = None
     conflict: ConflictMonitor = None
     rate: RateMonitor = None
+    grid_t: float | None = None        # a time on the sender's cycle grid (smoothed over accepted frames)
+    crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
 
     def reset(self):
         self.counter.reset()
         self.seq = -1
         self.last_t = None
         self.candidate = None
-        self.last_speed = self.prev_speed = None
+        self.grid_t = None
 
 
 class InputDecoder:
@@ -102,7 +101,6 @@ class InputDecoder:
             msg = self.db.get_message_by_name(name)
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
             self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
-                                                 speed="EngineSpeed" if name == dbc.ENGINE_DATA else "IsgSpeed",
                                                  conflict=ConflictMonitor(), rate=RateMonitor())
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
@@ -210,7 +208,14 @@ class InputDecoder:
     def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
         """An accepted frame into its stream's sequence and the pending slots."""
         stream.candidate = None
-        stream.prev_speed, stream.last_speed = stream.last_speed, values.get(stream.speed)
+        if stream.last_t is not None and t - stream.last_t < 0.5 * self.cycle_s:
+            stream.crowded_t = t                # two accepted within half a cycle: a flood's frames
+        if stream.grid_t is None or (step is None and (stream.last_t is None or
+                                                       t - stream.last_t > RESTART_GAP_CYCLES * self.cycle_s)):
+            stream.grid_t = t                   # (a counter restart alone moves it only as any frame)
+        elif stream.rate.grid_t is None:        # (not during a flood: its slots keep their own grid)
+            on_grid = stream.grid_t + round((t - stream.grid_t) / self.cycle_s) * self.cycle_s
+            stream.grid_t = on_grid + PHASE_GAIN * (t - on_grid)
         if step is None or stream.seq < 0:
             # (re)start of this stream: sequence continued from the time since its last frame
             if stream.seq < 0 or stream.last_t is None:
@@ -236,60 +241,59 @@ class InputDecoder:
 
     # ---- a flooded ID (ecu.input_guard) ------------------------------------------------
     def _flooded_frame(self, stream: _Stream, msg, t: float, now) -> bool:
-        """A frame of a flooded ID: shed unless it is a candidate for the followed sender's
-        next slot; the best candidate goes in once its slot is over."""
+        """A frame of a flooded ID: shed unless it falls in the followed sender's next slot; a
+        slot's frames are compared on their raw bytes and one goes in once the slot is over."""
         rate, cycle = stream.rate, self.cycle_s
         if rate.slot is not None and t > rate.grid_t + (rate.slot[0] + PHASE_WINDOW) * cycle:
             self._close_slot(stream)
-        if stream.last_t is None or stream.counter.last_counter is None:
-            self._reject("flood")               # no sender followed yet: nothing to keep
-            return False
         if rate.grid_t is None:
-            rate.grid_t = stream.last_t
+            if stream.grid_t is None:
+                self._reject("flood")           # no sender followed yet: nothing to keep
+                return False
+            rate.grid_t = stream.grid_t
+            if stream.crowded_t is not None and t - stream.crowded_t < 10 * cycle:
+                # the flood's first frames went in before it was seen (counters in sequence): the
+                # sequence numbers are not the sender's, so the stream restarts (pairing found anew)
+                stream.seq = -1
         phase = (t - rate.grid_t) / cycle
         n = round(phase)
-        if n < 1 or abs(phase - n) > PHASE_WINDOW:
+        data = msg.data
+        if n < 1 or abs(phase - n) > PHASE_WINDOW or len(data) != 8 or msg.dlc != 8 or msg.is_extended_id:
             self._reject("flood")               # off the followed sender's grid: shed unread
             return False
-        data = bytes(msg.data)
-        counter = data[1] & 0x0F if len(data) == 8 else -1
-        if msg.dlc != 8 or counter != (stream.counter.last_counter + n) % e2e.COUNTER_MODULO or \
-                msg.is_extended_id or not e2e.check_crc(stream.frame_id, data):
+        data = bytes(data)
+        if not e2e.check_crc(stream.frame_id, data):
             self._reject("flood")
             return False
+        if rate.slot is None or rate.slot[0] != n:
+            rate.slot = [n, Counter(), []]
+        key = data[2:]                          # the signals' bytes (not the counter and CRC)
+        rate.slot[1][key] += 1
+        rate.slot[2].append((abs(phase - n), t, data, now, key))
+        return False
+
+    def _close_slot(self, stream: _Stream) -> None:
+        """One frame of the flood's slot goes in, the others are shed: one whose signal bytes no
+        other frame of the slot has (the flood repeats its content), nearest the slot's time."""
+        rate = stream.rate
+        n, keys, frames = rate.slot
+        rate.slot = None
+        self.rejected["flood"] += len(frames) - 1
+        rate.grid_t += n * self.cycle_s
+        off, t, data, now, key = min(frames, key=lambda f: (keys[f[4]] > 1, f[0]))
+        if keys[key] == 1:                      # a frame of its own: the followed sender's grid
+            rate.grid_t += PHASE_GAIN * (t - rate.grid_t)
         try:
             values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
         except Exception:
             self._reject("flood")
-            return False
+            return
         for name, value in values.items():
             lo, hi = stream.signals.get(name, (None, None))
             if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
                 self._reject("flood")
-                return False
-        last, prev = stream.last_speed, stream.prev_speed
-        speed = values.get(stream.speed, 0.0)
-        predicted = last if last is not None else speed
-        if last is not None and prev is not None:
-            predicted = last + n * (last - prev)
-        # the speed's continuation first (0.5 rpm resolution steps), then the slot's time
-        score = (round(abs(speed - predicted) / 0.5), abs(phase - n))
-        slot = rate.slot
-        if slot is None or n < slot[0] or (n == slot[0] and score < slot[1]):
-            rate.slot = [n, score, t, counter, values, now, (slot[6] + 1) if slot and slot[0] == n else 1]
-        else:
-            slot[6] += 1
-        return False
-
-    def _close_slot(self, stream: _Stream) -> None:
-        """The chosen candidate of the flood's slot goes in; the others were shed."""
-        rate = stream.rate
-        n, _, t, counter, values, now, candidates = rate.slot
-        rate.slot = None
-        self.rejected["flood"] += candidates - 1
-        rate.grid_t += n * self.cycle_s
-        rate.grid_t += PHASE_GAIN * (t - rate.grid_t)
-        stream.counter.last_counter = counter
+                return
+        stream.counter.last_counter = data[1] & 0x0F
         self._commit(stream, t, values, n, now)
 
     @property

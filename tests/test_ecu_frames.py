@@ -258,7 +258,8 @@ def test_forged_frames_between_genuine_ones_change_nothing(db):
     assert dec.floods == [dbc.ENGINE_DATA, dbc.ISG_DATA] and dec.conflicts == [dbc.ENGINE_DATA, dbc.ISG_DATA]
     assert set(dec.rejected) == {"counter_sequence", "counter_repeated", "counter_invalid", "crc", "flood"}
     assert dec.rejected["counter_sequence"] == 2 * dec.rejected["crc"] and dec.rejected["flood"] > 400
-    assert dec.counts["accepted"] + dec.rejected_total + 4 == len(msgs)     # 4: in the two open slots
+    waiting = sum(len(s.rate.slot[2]) for s in dec.streams.values() if s.rate.slot)    # the open slots
+    assert dec.counts["accepted"] + dec.rejected_total + waiting == len(msgs)
 
 
 def test_jitter_does_not_change_dt_or_pairing(db):
