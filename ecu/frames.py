@@ -208,12 +208,13 @@ class InputDecoder:
     def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
         """An accepted frame into its stream's sequence and the pending slots."""
         stream.candidate = None
-        if stream.last_t is not None and t - stream.last_t < 0.5 * self.cycle_s:
+        crowded = stream.last_t is not None and t - stream.last_t < 0.5 * self.cycle_s
+        if crowded:
             stream.crowded_t = t                # two accepted within half a cycle: a flood's frames
         if stream.grid_t is None or (step is None and (stream.last_t is None or
                                                        t - stream.last_t > RESTART_GAP_CYCLES * self.cycle_s)):
             stream.grid_t = t                   # (a counter restart alone moves it only as any frame)
-        elif stream.rate.grid_t is None:        # (not during a flood: its slots keep their own grid)
+        elif stream.rate.grid_t is None and not crowded:    # (a flood's slots keep their own grid)
             on_grid = stream.grid_t + round((t - stream.grid_t) / self.cycle_s) * self.cycle_s
             stream.grid_t = on_grid + PHASE_GAIN * (t - on_grid)
         if step is None or stream.seq < 0:
@@ -258,9 +259,21 @@ class InputDecoder:
         phase = (t - rate.grid_t) / cycle
         n = round(phase)
         data = msg.data
-        if n < 1 or abs(phase - n) > PHASE_WINDOW or len(data) != 8 or msg.dlc != 8 or msg.is_extended_id:
-            self._reject("flood")               # off the followed sender's grid: shed unread
+        if len(data) != 8 or msg.dlc != 8 or msg.is_extended_id:
+            self._reject("flood")
             return False
+        if n < 1 or abs(phase - n) > PHASE_WINDOW:
+            # off the followed sender's grid: shed unread, unless its signal bytes are not the
+            # flood's own (one comparison) and its CRC is valid: then the grid was lost (the flood
+            # began before it was seen, the sender's clock moved) and this frame finds it again
+            if rate.dominant is None or data[2:] == rate.dominant or not e2e.check_crc(stream.frame_id, data):
+                self._reject("flood")
+                return False
+            if rate.slot is not None:
+                self._close_slot(stream)
+            n = max(1, n)
+            rate.grid_t = t - n * cycle
+            self.counts["flood_regrid"] += 1
         data = bytes(data)
         if not e2e.check_crc(stream.frame_id, data):
             self._reject("flood")
@@ -281,8 +294,15 @@ class InputDecoder:
         self.rejected["flood"] += len(frames) - 1
         rate.grid_t += n * self.cycle_s
         off, t, data, now, key = min(frames, key=lambda f: (keys[f[4]] > 1, f[0]))
+        common, count = keys.most_common(1)[0]
+        rate.dominant = common if count > 1 else rate.dominant
         if keys[key] == 1:                      # a frame of its own: the followed sender's grid
             rate.grid_t += PHASE_GAIN * (t - rate.grid_t)
+        elif key != stream.last_data[2:]:
+            # only the flood's content, and the sender's last frame said otherwise: its frame is
+            # late or lost, the slot is left empty (a lost frame) rather than filled with the flood's
+            self.rejected["flood"] += 1
+            return
         try:
             values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
         except Exception:
@@ -294,7 +314,9 @@ class InputDecoder:
                 self._reject("flood")
                 return
         stream.counter.last_counter = data[1] & 0x0F
-        self._commit(stream, t, values, n, now)
+        stream.last_data = data
+        # the sequence step from the time since the last frame taken (the flood's counters are its own)
+        self._commit(stream, t, values, max(1, round((t - stream.last_t) / self.cycle_s)), now)
 
     @property
     def conflicts(self) -> list[str]:

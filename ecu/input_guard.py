@@ -35,8 +35,9 @@ FLOOD_FACTOR = 3.0           # the brief's "more than 3× its cycle"
 FLOOD_HOLD_S = 1.0
 MIN_CYCLE_S = 0.001          # the fastest input cycle the plant offers (--cycle-ms 1)
 # a flood's slot: the followed sender's frames arrive within this share of a cycle of their slot
-# (udp_multicast on a loaded 2-core machine: jitter p99 0.8 ms at 10 ms, EngineData max period 13.9 ms)
-PHASE_WINDOW = 0.25
+# (udp_multicast on a loaded 2-core machine: jitter p99 0.8 ms at 10 ms; under a 10k/s flood the
+# plant's frames came up to 3.3 ms late)
+PHASE_WINDOW = 0.4
 PHASE_GAIN = 0.1             # the slot grid follows the taken frames this slowly (a fake taken moves it little)
 
 
@@ -65,7 +66,7 @@ class ConflictMonitor:
 class RateMonitor:
     """Frames of one ID per FLOOD_WINDOW_S against a limit; `flooded` while over it (+ hold)."""
 
-    __slots__ = ("t0", "count", "until", "last_t", "raised", "slot", "grid_t")
+    __slots__ = ("t0", "count", "until", "last_t", "raised", "slot", "grid_t", "dominant")
 
     def __init__(self):
         self.t0 = None
@@ -75,6 +76,7 @@ class RateMonitor:
         self.raised = 0
         self.slot = None          # the flood's current slot: [n, score, t, counter, values, now, candidates]
         self.grid_t = None        # the slot grid's anchor (a time on the followed sender's grid)
+        self.dominant = None      # the signal bytes the flood's frames repeat (a slot's most common)
 
     def over(self, t: float, limit: float) -> bool:
         """Count a frame at `t` (s); True while the ID is flooded."""
