@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis")
 
 
 @pytest.mark.slow
@@ -35,8 +35,9 @@ def test_quick_bench_emits_json(tmp_path):
     if res["meta"]["multicast"]:
         assert {"timing", "startup", "ecu_rss_mb"} <= set(res["bus"])
         assert {"ecu", "udp", "ecu_max_ok_rate"} <= set(res["load"])
+        assert {"overruns_not_starved", "plant_starts", "reports", "learned", "shed"} <= set(res["flood"])
     else:
-        assert "skipped" in res["bus"] and "skipped" in res["load"]
+        assert "skipped" in res["bus"] and "skipped" in res["load"] and "skipped" in res["flood"]
     assert all({"target", "figure", "met"} <= set(t) for t in res["targets"])
 
 

@@ -7,7 +7,8 @@ pick instead, side by side in one run.
 Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start analysis,
 CWT vs PyWavelets), bus (output period and jitter seen by an independent listener process,
 drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
-drops), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
+drops), flood (plant + ECU + a node flooding EngineData with valid CRCs at 10k frames/s: tick
+overruns not starved, starts reported, none learned; tools/bench/flood.py), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
 ``cantools decode``, on a generated candump log), analysis (a long log with many starts).
 
 Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
@@ -33,7 +34,7 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "decode", "analysis")
+SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
@@ -47,7 +48,8 @@ def _config(args) -> dict:
             "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
             "udp_rates": () if quick else (64000, 96000),
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
-            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20}
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
+            "flood_rate": 10000.0, "flood_starts": 1 if quick else 3}
 
 
 # --------------------------------------------------------------------------- sections
@@ -77,6 +79,11 @@ def run_load(cfg, tmp):
     return load_run(cfg["load_rates"], cfg["load_seconds"], cfg["udp_rates"])
 
 
+def run_flood(cfg, tmp):
+    from tools.bench.flood import flood_run
+    return flood_run(cfg["flood_rate"], cfg["flood_starts"])
+
+
 def run_decode(cfg, tmp):
     import dbc
     from tools.bench.offline import decode_comparison
@@ -88,7 +95,7 @@ def run_analysis(cfg, tmp):
     return offline_analysis(tmp / "analysis", cfg["analysis_starts"])
 
 
-NEEDS_BUS = {"bus", "load"}
+NEEDS_BUS = {"bus", "load", "flood"}
 
 
 # ------------------------------------------------------------------------------ table
@@ -167,6 +174,15 @@ def table(r: dict, cfg: dict) -> str:
         row("load", "ECU clean up to (below its first failed step); udp_multicast first loss",
             f"{_f(ld.get('ecu_max_ok_rate'))} frames/s; {_f(ld.get('udp_first_loss_rate'))} frames/s "
             "(saturated classical CAN at 1 Mbit/s: ~7,400 worst case, ~8,750 typical)")
+    fl = r.get("flood", {})
+    if "overruns" in fl:
+        row("flood", f"valid-CRC EngineData flood at {_f(fl['flood_rate'])} frames/s ({_f(fl['flood_sent'])} sent): shed",
+            _f(fl.get("shed")))
+        row("flood", "ECU ticks / overruns / of them not starved; tick CPU p99 / max",
+            f"{fl['ticks']} / {fl['overruns']} / {fl['overruns_not_starved']}; "
+            f"{_f(fl.get('tick_cpu_ms_p99'), ' ms')} / {_f(fl.get('tick_cpu_ms_max'), ' ms')}")
+        row("flood", "plant starts / reported / learned / aborted",
+            f"{fl['plant_starts']} / {fl['reports']} / {fl['learned']} / {fl['aborted']}")
     d = r.get("decode", {})
     if "tools_decode" in d:
         row("decode", "log", f"{d['frames']:,} frames, {d['log_mb']} MB candump -L")
@@ -246,7 +262,7 @@ def main(argv=None) -> int:
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_"))
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
-    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load,
+    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load, "flood": run_flood,
                "decode": run_decode, "analysis": run_analysis}
     try:
         for name in SECTIONS:

@@ -54,6 +54,11 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     # quick: 1 s per rate, the sender's achieved rate falls short of the 8,750 asked (8,716 seen)
     add("ECU keeps up with >= 8,750 frames/s (no overrun, no lost input)", v, v is not None and v >= 8750,
         small_run_judges=False)
+    v = get(r, "flood", "overruns_not_starved")
+    starts, reports, learned = (get(r, "flood", k) for k in ("plant_starts", "reports", "learned"))
+    add("10k frames/s valid-CRC flood: 0 non-starved overruns, every start reported, none learned", v,
+        v == 0 and starts is not None and reports == starts and learned == 0,
+        "" if v is None else f"{reports} of {starts} starts reported, {learned} learned")
     sp = get(r, "decode", "speedup_cpu")
     n = get(r, "decode", "frames")
     add("tools.decode >= 10x the per-frame LogReader script (CPU time)", sp, sp is not None and sp >= 10,
