@@ -15,13 +15,16 @@ does, and these are what ecu.frames.InputDecoder watches per input ID:
   counters per input (3 in a window) never raise it.
 * **A flood** (`RateMonitor`): more than FLOOD_FACTOR × the input's cycle rate in a
   FLOOD_WINDOW_S window (the measured cycle, or MIN_CYCLE_S before it is measured) raises
-  InputFlood for FLOOD_HOLD_S after the last window over the limit.  While it lasts the frames
-  of that ID are shed on their timestamp alone, before the CRC and the decoding, except those
-  that fall within ±PHASE_WINDOW cycles of the followed sender's next slot; of those, the ones
-  with the expected counter and a valid CRC are candidates, and the one whose speed continues
-  the followed stream best (ties: the one nearest the slot's time) is taken.  So the real
-  sender's frames still go in while a flood with valid CRCs and consecutive counters is shed
-  (it cannot be told apart by E2E alone: a start taken during it is reported, never learned).
+  InputFlood for FLOOD_HOLD_S after the last window over the limit.  While it lasts, a frame of
+  that ID is shed on its timestamp alone, before the CRC and the decoding, unless it falls
+  within ±PHASE_WINDOW cycles of the followed sender's next slot (its grid as measured before
+  the flood).  Of a slot's frames with a valid CRC one goes in: one whose signal bytes no other
+  frame of the slot has (a flood repeats its content; the counter is no help, the flood's are
+  in sequence too), else one with the content the sender's last frame had (at rest the flood
+  and the sender say the same), else none (a lost frame).  A frame off the grid whose signal
+  bytes are not the flood's finds the grid again.  So the real sender's frames still go in
+  under a flood of constant content; a flood that imitates the sender's values cannot be told
+  apart by E2E alone: a start during a flood is reported, never learned.
 """
 from __future__ import annotations
 

@@ -136,11 +136,13 @@ def test_value_tables_and_enums(db):
     assert dbc.EcuState.FAULT == 4
     comment = db.get_message_by_name("EcuStatus").get_signal_by_name("FaultFlags").comment
     bits = ["EngineDataTimeout", "IsgDataTimeout", "E2eError", "StartAborted",
-            "LearningRejected", "StoreError", "NoResonance", "InputRange", "InputFramesLost"]
+            "LearningRejected", "StoreError", "NoResonance", "InputRange", "InputFramesLost",
+            "InputConflict", "InputFlood"]
     for bit, word in enumerate(bits):
         assert f"bit {bit} {word}" in comment
     flags = [f for f in dbc.FaultFlag if f]
-    assert [f.value for f in flags] == [1 << b for b in range(9)]
+    assert [f.value for f in flags] == [1 << b for b in range(11)]
+    assert "bits 11..15 reserved" in comment
     assert dbc.FaultFlag.E2E_ERROR | dbc.FaultFlag.INPUT_RANGE == 0x84
 
 
