@@ -227,3 +227,19 @@ def test_start_to_start_jump_beyond_the_history_is_quarantined():
     assert ok.analysis.learning.accepted, ok.analysis.reasons
     assert len(pipe.learned_history) == 6
     assert jump_reason(lr.params(), lr.std_errors, history(1.0, 0.005)[:4], Plausibility()) is None  # < 5: not checked
+
+
+def test_honest_noisy_starts_stay_learned_with_the_quarantine_on():
+    """The project's own plant, honest data: 15 drivetrains × 7 noisy starts in one pipeline each
+    (the start-to-start check applies from the 6th), the ECU's plausibility rules on: every start
+    learned.  (15 × 20 gave 300/300 when this was written.)"""
+    from dataclasses import replace
+
+    from tools.paper import experiments as ex
+
+    rejected = []
+    for k, params in enumerate(ex.sweep_drivetrains()):
+        for r in ex.run_starts(params, starts=7, disturbances=replace(ex.NOISE, seed=k), plausibility=Plausibility()):
+            if not r.report.analysis.learning.accepted:
+                rejected.append((k, r.report.start_id, r.report.analysis.learning.reason))
+    assert not rejected, rejected
