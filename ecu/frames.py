@@ -44,7 +44,8 @@ from dataclasses import dataclass
 import dbc
 from dbc import e2e
 
-from .input_guard import FLOOD_FACTOR, FLOOD_WINDOW_S, MIN_CYCLE_S, PHASE_GAIN, PHASE_WINDOW, ConflictMonitor, RateMonitor
+from .input_guard import (FLOOD_BURST, FLOOD_FACTOR, FLOOD_WINDOW_S, MIN_CYCLE_S, PHASE_GAIN, PHASE_WINDOW,
+                          ConflictMonitor, RateMonitor)
 from .sample import Sample
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
@@ -144,7 +145,8 @@ class InputDecoder:
         t = float(msg.timestamp)
         if math.isfinite(t):                    # the flood gate, before the CRC and the decoding
             rate = stream.rate
-            if rate.over(t, FLOOD_FACTOR * FLOOD_WINDOW_S / (self.cycle_s if self.cycle_measured else MIN_CYCLE_S)):
+            if rate.over(t, FLOOD_BURST + FLOOD_FACTOR * FLOOD_WINDOW_S /
+                         (self.cycle_s if self.cycle_measured else MIN_CYCLE_S)):
                 return self._flooded_frame(stream, msg, t, now)
             if rate.grid_t is not None:         # the flood is over: its last slot goes in first
                 if rate.slot is not None:

@@ -11,6 +11,7 @@ import pytest
 
 import dbc
 from dbc import EcuState, FaultFlag, e2e
+from ecu.input_guard import FLOOD_BURST
 from ecu.pipeline import EcuPipeline, StartReport
 from ecu.plausibility import Plausibility, jump_reason
 from ecu.service import EcuService
@@ -160,7 +161,7 @@ def test_valid_crc_flood_is_shed_and_the_starts_are_still_reported(tmp_path):
         assert r["resonance_frequency_hz"] == pytest.approx(c["resonance_frequency_hz"], rel=0.02)
     rejected = svc.decoder.rejected
     # (the flood's first few frames, before it was seen, are taken or rejected by their counter)
-    assert rejected["flood"] >= 0.99 * n and svc.decoder.counts["accepted"] <= len(real) * 2 / 3 + 30
+    assert rejected["flood"] >= 0.99 * n and svc.decoder.counts["accepted"] <= len(real) * 2 / 3 + FLOOD_BURST + 30
     assert not kind(events, "start_aborted")
     assert any(int(s["FaultFlags"]) & FaultFlag.INPUT_FLOOD for s in status)
     assert json.loads((tmp_path / "store.json").read_text())["learned"] is None

@@ -251,15 +251,11 @@ def test_forged_frames_between_genuine_ones_change_nothing(db):
                 msgs.append(frame(m.arbitration_id, payload(db, name, k + 50, counter=counter), m.timestamp + 1e-4))
             msgs.append(frame(m.arbitration_id, bytes([m.data[0] ^ 0xFF]) + bytes(m.data[1:]), m.timestamp + 2e-4))
     samples = run(dec, msgs)
-    # six frames per cycle on each input ID is a flood (ecu.input_guard, above 3x the cycle rate):
-    # from the 9th cycle on they are shed before the CRC, the genuine ones still go in (the last
-    # one waits in its slot for a later frame); before that each is rejected for its own reason
-    assert samples == clean[:-1]
-    assert dec.floods == [dbc.ENGINE_DATA, dbc.ISG_DATA] and dec.conflicts == [dbc.ENGINE_DATA, dbc.ISG_DATA]
-    assert set(dec.rejected) == {"counter_sequence", "counter_repeated", "counter_invalid", "crc", "flood"}
-    assert dec.rejected["counter_sequence"] == 2 * dec.rejected["crc"] and dec.rejected["flood"] > 400
-    waiting = sum(len(s.rate.slot[2]) for s in dec.streams.values() if s.rate.slot)    # the open slots
-    assert dec.counts["accepted"] + dec.rejected_total + waiting == len(msgs)
+    assert samples == clean
+    assert dec.rejected == {"counter_sequence": 240, "counter_repeated": 120, "counter_invalid": 120, "crc": 120}
+    # a second sender's pattern (ecu.input_guard: stale counters, repeats with other data) is
+    # flagged; six frames per cycle in a burst are not yet a flood (3x the cycle + FLOOD_BURST)
+    assert dec.conflicts == [dbc.ENGINE_DATA, dbc.ISG_DATA] and dec.floods == []
 
 
 def test_jitter_does_not_change_dt_or_pairing(db):
