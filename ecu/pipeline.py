@@ -18,7 +18,7 @@ from .analysis import AnalysisConfig, StartAnalysis, Window, analyse
 from .identify import identify, reestimate, with_learned
 from .eskf import Eskf, EskfTuning
 from .model import DrivetrainModel
-from .plausibility import Plausibility, gear_ratio_reason, jump_reason
+from .plausibility import Plausibility, confirmed_level, gear_ratio_reason, jump_reason
 from .sample import Sample
 from .startup import StartConfig, StartDetector
 
@@ -120,6 +120,7 @@ class EcuPipeline:
         if self.nominal_gear_ratio is None and not self.identify:
             self.nominal_gear_ratio = self.model.gear_ratio
         self.learned_history: list[dict] = []   # accepted learned sets, oldest first
+        self.jumped: list[dict] = []            # consecutive sets quarantined as jumps
         self._taint = None          # why the start in progress must not be learned (input conflict)
 
     def seed_history(self, sets) -> None:
@@ -324,9 +325,22 @@ class EcuPipeline:
         self._taint = None
         lr = result.learning
         why = tainted
+        jump = None
         if why is None and lr.accepted:
-            why = gear_ratio_reason(lr.gear_ratio, self.nominal_gear_ratio, self.plausibility) or \
-                jump_reason(lr.params(), lr.std_errors, self.learned_history, self.plausibility)
+            why = gear_ratio_reason(lr.gear_ratio, self.nominal_gear_ratio, self.plausibility)
+            if why is None:
+                why = jump = jump_reason(lr.params(), lr.std_errors, self.learned_history, self.plausibility)
+        if jump is not None:
+            # a jump is held apart; confirmed by consecutive starts that agree among themselves (a
+            # drivetrain that changed: a new damper), the new level replaces the history
+            self.jumped = self.jumped + [lr.params()]
+            if confirmed_level(self.jumped, self.plausibility):
+                self.learned_history, self.jumped = self.jumped, []
+                return replace(result, reasons=result.reasons + (
+                    f"learned: a new level confirmed by {self.plausibility.confirm_starts} consecutive starts "
+                    f"(the last was quarantined: {jump})",))
+        elif lr.accepted or tainted is None:
+            self.jumped = []            # (a tainted start neither confirms nor breaks a new level)
         if why is None:
             if lr.accepted:
                 self.learned_history = (self.learned_history + [lr.params()])[-self.plausibility.history:]

@@ -12,6 +12,8 @@ things a start cannot change are checked here:
   in units of their scatter (1.4826 × MAD, at least `min_relative_scatter` of the median) and
   of the start's own σ combined; beyond `max_jump_sigmas` it is a different drivetrain (or a
   different sender), not the next start of this one.  Checked once `min_history` sets are there.
+  A drivetrain that really changed (a new damper) is learned once `confirm_starts` consecutive
+  quarantined starts agree among themselves: that level then replaces the history.
 
 Pure functions; the pipeline keeps the history (ecu.pipeline) and the store the rejected
 results apart from the learned set (ecu.store: history entries with params_accepted false).
@@ -35,6 +37,9 @@ class Plausibility:
     # scatter floor: our plant's noisy starts scatter 1.8 % (Keq) to 3 % (J_ICE) 1σ, clean ones
     # 0.1-0.5 %; without a floor a clean history would call a 1 % change 10σ
     min_relative_scatter: float = 0.01
+    # consecutive quarantined jumps that agree among themselves (each within max_jump_sigmas of
+    # the others' median, the scatter floor as the scatter) confirm a new level: it is learned
+    confirm_starts: int = 3
 
 
 def gear_ratio_reason(learned_ratio: float, nominal_ratio: float | None, config: Plausibility) -> str | None:
@@ -47,6 +52,16 @@ def gear_ratio_reason(learned_ratio: float, nominal_ratio: float | None, config:
         return (f"gear ratio {learned_ratio:.4f} is {100 * off:+.2f} % off the design value "
                 f"{nominal_ratio:.4f} (allowed ±{100 * tol:g} %): implausible, quarantined")
     return None
+
+
+def confirmed_level(jumped: list[dict], config: Plausibility) -> bool:
+    """True where the last `confirm_starts` quarantined jumps agree among themselves."""
+    last = jumped[-config.confirm_starts:]
+    if config.confirm_starts < 2 or len(last) < config.confirm_starts:
+        return False
+    among = Plausibility(max_jump_sigmas=config.max_jump_sigmas, min_history=len(last) - 1,
+                         history=len(last), min_relative_scatter=config.min_relative_scatter)
+    return all(jump_reason(s, {}, last[:k] + last[k + 1:], among) is None for k, s in enumerate(last))
 
 
 def jump_reason(values: dict, std: dict, history: list[dict], config: Plausibility) -> str | None:

@@ -244,3 +244,18 @@ def test_honest_noisy_starts_stay_learned_with_the_quarantine_on():
             if not r.report.analysis.learning.accepted:
                 rejected.append((k, r.report.start_id, r.report.analysis.learning.reason))
     assert not rejected, rejected
+
+
+def test_a_real_change_is_learned_once_consecutive_starts_confirm_it():
+    """A drivetrain that really changed (history: a Keq 20 % higher) is quarantined twice, then the
+    third consecutive start that agrees confirms the new level: learned, the history replaced."""
+    from ecu.model import DrivetrainModel
+
+    old = [{"keq": 1585.0 * 1.2 * (1 + 0.01 * k), "gear_ratio": TRUE_RATIO, "inertia_isg": 0.0876,
+            "inertia_ice": 0.38} for k in (-2, -1, 0, 1, 2)]
+    reports, pipe = _pipeline_reports(DrivetrainModel(), starts=3, history=old)
+    accepted = [r.analysis.learning.accepted for r in reports]
+    assert accepted == [False, False, True], [r.analysis.reasons for r in reports]
+    assert any("new level confirmed by 3" in why for why in reports[2].analysis.reasons)
+    assert len(pipe.learned_history) == 3 and pipe.jumped == []
+    assert pipe.learned_history[-1]["keq"] == pytest.approx(1585.0, rel=0.02)
