@@ -79,6 +79,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", metavar="PATH", help="nominal observer model (JSON/TOML), as python -m ecu")
     p.add_argument("--no-learn", action="store_true", help="keep the nominal parameters, as python -m ecu")
     p.add_argument("--vpo", type=int, default=15, help="CWT voices per octave (default 15)")
+    p.add_argument("--gear-ratio-tolerance", type=float, default=0.3, metavar="PCT",
+                   help="a learned gear ratio more than PCT %% off the nominal one is not learned, as "
+                        "python -m ecu (default 0.3; 0: off)")
     p.add_argument("--tick-ms", type=float, default=20.0, help="ECU tick replayed with our DBC (default 20)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
@@ -116,12 +119,17 @@ def load_params_model(params=None):
         raise UsageError(str(exc)) from None
 
 
-def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.0, identify: bool = False) -> Recorder:
+def make_pipeline(model, learn: bool = True, vpo: int = 15, tick_ms: float = 20.0, identify: bool = False,
+                  gear_ratio_tolerance: float = 0.3) -> Recorder:
     from ecu.analysis import AnalysisConfig
+    from ecu.plausibility import Plausibility
     if vpo < 1 or not 1.0 <= tick_ms <= 1000.0:
         raise UsageError("--vpo must be >= 1 and --tick-ms between 1 and 1000")
+    if not 0.0 <= gear_ratio_tolerance <= 100.0:
+        raise UsageError("--gear-ratio-tolerance must be between 0 and 100 (%)")
     return Recorder(model=model, learn=learn, identify=identify,
-                    analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=vpo))
+                    analysis_config=dataclasses.replace(AnalysisConfig(), voices_per_octave=vpo),
+                    plausibility=Plausibility(gear_ratio_tolerance=gear_ratio_tolerance / 100.0 or None))
 
 
 def _plain(o):
@@ -205,7 +213,7 @@ class LogAnalysis:
 
 def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=None,
                  identify=None, learn=True,
-                 vpo=15, tick_ms=20.0, progress=None, stdin=None) -> LogAnalysis:
+                 vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3, progress=None, stdin=None) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
     ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
     with the number of frames of each chunk read."""
@@ -216,7 +224,7 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
     if identify is None:        # blind where nothing describes the drivetrain: another DBC, no params
         identify = params is None and dbc is not None and not contract
     analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms,
-                                                           bool(identify)),
+                                                           bool(identify), gear_ratio_tolerance),
                         tick_ms / 1000.0, dict(sampling or {}), estimate_timing)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
@@ -246,7 +254,7 @@ def analyze(paths, dbc=None, mapping=None, params=None, **options) -> list[Start
     fuel_injection, damper_torque_true).  params: the nominal observer model, a JSON/TOML path,
     a dict or an ecu.model.DrivetrainModel.  options: units={role: unit}, estimate_timing=None (two senders: fit their timing; False: the timestamps), identify=None (blind: identify the
     drivetrain from the log; default: with another DBC and no params), sampling={role:
-    "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0.
+    "mean"|"point"}, learn=True, vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3 (%, 0: off; as python -m ecu).
 
     Returns one StartResult per complete start (``.to_dict()`` is the --json entry); the log's
     warnings go to ``warnings.warn``.  Raises dbc.errors.UsageError (bad DBC, mapping, params,
@@ -269,7 +277,8 @@ def run(args) -> int:
                               args.params, units=parse_pairs(args.unit, "--unit", "UNIT"),
                               sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
                               estimate_timing=args.estimate_timing, identify=args.identify or None,
-                              learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms, progress=bar.update)
+                              learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms,
+                              gear_ratio_tolerance=args.gear_ratio_tolerance, progress=bar.update)
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     result.check_input()
