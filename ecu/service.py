@@ -90,7 +90,7 @@ class EcuService:
         self.skipped_ticks = 0       # slots given up after an overrun (their frames are not sent)
         self.reports = 0
         self.timed_out: set[str] = set()
-        self.distrusted: dict[str, str] = {}     # fault line text -> since (two senders, a flood)
+        self.distrusted: dict[str, str] = {}     # fault text -> detail: two senders or a flood, now
         self.stop_requested = False
         self.tick_cost_s: list[float] = []
         self.tick_cpu_s: list[float] = []       # CPU time of each tick (this thread)
