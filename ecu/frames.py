@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import dbc
 from dbc import e2e
 
+from .input_guard import (FLOOD_BURST, FLOOD_FACTOR, FLOOD_WINDOW_S, MIN_CYCLE_S, PHASE_GAIN, PHASE_WINDOW,
+                          ConflictMonitor, RateMonitor)
 from .sample import Sample
 
 RAD_S_PER_RPM = 2.0 * math.pi / 60.0
@@ -66,12 +68,18 @@ class _Stream:
     last_t: float | None = None        # timestamp of the last accepted frame
     candidate: tuple | None = None     # (counter, t) of a rejected out-of-sequence frame
     intervals: list = None             # first frame intervals per counter step (cycle measurement)
+    last_data: bytes = b""             # payload of the last accepted frame (a duplicate is no conflict)
+    conflict: ConflictMonitor = None
+    rate: RateMonitor = None
+    grid_t: float | None = None        # a time on the sender's cycle grid (smoothed over accepted frames)
+    crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
 
     def reset(self):
         self.counter.reset()
         self.seq = -1
         self.last_t = None
         self.candidate = None
+        self.grid_t = None
 
 
 class InputDecoder:
@@ -97,7 +105,8 @@ class InputDecoder:
         for name in self.INPUTS:
             msg = self.db.get_message_by_name(name)
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
-            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta))
+            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
+                                                 conflict=ConflictMonitor(), rate=RateMonitor())
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
         self._ignored_ids = {m.frame_id for m in self.db.messages} - set(self.streams)
@@ -137,6 +146,16 @@ class InputDecoder:
             else:
                 self._reject("unknown_id")
             return False
+        t = float(msg.timestamp)
+        if math.isfinite(t):                    # the flood gate, before the CRC and the decoding
+            rate = stream.rate
+            if rate.over(t, FLOOD_BURST + FLOOD_FACTOR * FLOOD_WINDOW_S /
+                         (self.cycle_s if self.cycle_measured else MIN_CYCLE_S)):
+                return self._flooded_frame(stream, msg, t, now)
+            if rate.grid_t is not None:         # the flood is over: its last slot goes in first
+                if rate.slot is not None:
+                    self._close_slot(stream)
+                rate.grid_t = None
         data = bytes(msg.data)
         if self.verifier is not None:
             data, reason = self.verifier.verify(stream.frame_id, data, bool(getattr(msg, "is_fd", False)))
@@ -163,10 +182,12 @@ class InputDecoder:
             self._reject("counter_invalid")
             return False
         if status is e2e.E2EStatus.REPEATED:
+            stream.conflict.note(data != stream.last_data)     # other data: a second sender
             self._reject("counter_repeated")
             return False
         step = None                             # sequence step; None: (re)start
         if status is e2e.E2EStatus.WRONG_SEQUENCE:
+            stream.conflict.note(True)
             stream.counter.last_counter = previous          # not adopted from one frame
             cand, stream.candidate = stream.candidate, (counter, t)
             if cand is None or (counter - cand[0]) % e2e.COUNTER_MODULO != 1 or t - cand[1] < 0.5 * self.cycle_s:
@@ -190,7 +211,23 @@ class InputDecoder:
                 stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
                 self._reject("range")
                 return False
+        if step is not None:
+            stream.conflict.note(False)
+        stream.last_data = data
+        return self._commit(stream, t, values, step, now)
+
+    def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
+        """An accepted frame into its stream's sequence and the pending slots."""
         stream.candidate = None
+        crowded = stream.last_t is not None and t - stream.last_t < 0.5 * self.cycle_s
+        if crowded:
+            stream.crowded_t = t                # two accepted within half a cycle: a flood's frames
+        if stream.grid_t is None or (step is None and (stream.last_t is None or
+                                                       t - stream.last_t > RESTART_GAP_CYCLES * self.cycle_s)):
+            stream.grid_t = t                   # (a counter restart alone moves it only as any frame)
+        elif stream.rate.grid_t is None and not crowded:    # (a flood's slots keep their own grid)
+            on_grid = stream.grid_t + round((t - stream.grid_t) / self.cycle_s) * self.cycle_s
+            stream.grid_t = on_grid + PHASE_GAIN * (t - on_grid)
         if step is None or stream.seq < 0:
             # (re)start of this stream: sequence continued from the time since its last frame
             if stream.seq < 0 or stream.last_t is None:
@@ -213,6 +250,94 @@ class InputDecoder:
             del pending[min(pending)]
             self.counts["pending_overflow"] += 1
         return True
+
+    # ---- a flooded ID (ecu.input_guard) ------------------------------------------------
+    def _flooded_frame(self, stream: _Stream, msg, t: float, now) -> bool:
+        """A frame of a flooded ID: shed unless it falls in the followed sender's next slot; a
+        slot's frames are compared on their raw bytes and one goes in once the slot is over."""
+        rate, cycle = stream.rate, self.cycle_s
+        if rate.slot is not None and t > rate.grid_t + (rate.slot[0] + PHASE_WINDOW) * cycle:
+            self._close_slot(stream)
+        if rate.grid_t is None:
+            if stream.grid_t is None:
+                self._reject("flood")           # no sender followed yet: nothing to keep
+                return False
+            rate.grid_t = stream.grid_t
+            if stream.crowded_t is not None and t - stream.crowded_t < 10 * cycle:
+                # the flood's first frames went in before it was seen (counters in sequence): the
+                # sequence numbers are not the sender's, so the stream restarts (pairing found anew)
+                stream.seq = -1
+        phase = (t - rate.grid_t) / cycle
+        n = round(phase)
+        data = msg.data
+        if len(data) != 8 or msg.dlc != 8 or msg.is_extended_id:
+            self._reject("flood")
+            return False
+        if n < 1 or abs(phase - n) > PHASE_WINDOW:
+            # off the followed sender's grid: shed unread, unless its signal bytes are not the
+            # flood's own (one comparison) and its CRC is valid: then the grid was lost (the flood
+            # began before it was seen, the sender's clock moved) and this frame finds it again
+            if rate.dominant is None or data[2:] == rate.dominant or not e2e.check_crc(stream.frame_id, data):
+                self._reject("flood")
+                return False
+            if rate.slot is not None:
+                self._close_slot(stream)
+            n = max(1, n)
+            rate.grid_t = t - n * cycle
+            self.counts["flood_regrid"] += 1
+        data = bytes(data)
+        if not e2e.check_crc(stream.frame_id, data):
+            self._reject("flood")
+            return False
+        if rate.slot is None or rate.slot[0] != n:
+            rate.slot = [n, Counter(), []]
+        key = data[2:]                          # the signals' bytes (not the counter and CRC)
+        rate.slot[1][key] += 1
+        rate.slot[2].append((abs(phase - n), t, data, now, key))
+        return False
+
+    def _close_slot(self, stream: _Stream) -> None:
+        """One frame of the flood's slot goes in, the others are shed: one whose signal bytes no
+        other frame of the slot has (the flood repeats its content), nearest the slot's time."""
+        rate = stream.rate
+        n, keys, frames = rate.slot
+        rate.slot = None
+        self.rejected["flood"] += len(frames) - 1
+        rate.grid_t += n * self.cycle_s
+        off, t, data, now, key = min(frames, key=lambda f: (keys[f[4]] > 1, f[0]))
+        common, count = keys.most_common(1)[0]
+        rate.dominant = common if count > 1 else rate.dominant
+        if keys[key] == 1:                      # a frame of its own: the followed sender's grid
+            rate.grid_t += PHASE_GAIN * (t - rate.grid_t)
+        elif key != stream.last_data[2:]:
+            # only the flood's content, and the sender's last frame said otherwise: its frame is
+            # late or lost, the slot is left empty (a lost frame) rather than filled with the flood's
+            self.rejected["flood"] += 1
+            return
+        try:
+            values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
+        except Exception:
+            self._reject("flood")
+            return
+        for name, value in values.items():
+            lo, hi = stream.signals.get(name, (None, None))
+            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+                self._reject("flood")
+                return
+        stream.counter.last_counter = data[1] & 0x0F
+        stream.last_data = data
+        # the sequence step from the time since the last frame taken (the flood's counters are its own)
+        self._commit(stream, t, values, max(1, round((t - stream.last_t) / self.cycle_s)), now)
+
+    @property
+    def conflicts(self) -> list[str]:
+        """Input messages with two senders on their ID now (InputConflict)."""
+        return [s.name for s in self.streams.values() if s.conflict.active]
+
+    @property
+    def floods(self) -> list[str]:
+        """Input messages flooded now (InputFlood)."""
+        return [s.name for s in self.streams.values() if s.rate.flooded]
 
     def _measure_cycle(self) -> None:
         got = [sorted(s.intervals or []) for s in (self._engine, self._isg)]
@@ -325,5 +450,7 @@ class InputDecoder:
                 "ignored": self.counts["ignored"], "unpaired": self.counts["unpaired"],
                 "lost_frames": self.lost_frames, "resyncs": self.counts["resync"],
                 "counter_restarts": self.counts["counter_restart"], "rejected": dict(self.rejected),
+                "conflicts_raised": sum(s.conflict.raised for s in self.streams.values()),
+                "floods_raised": sum(s.rate.raised for s in self.streams.values()),
                 "rejected_total": self.rejected_total,
                 **({"auth_resyncs": self.verifier.resyncs} if self.verifier is not None else {})}

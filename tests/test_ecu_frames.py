@@ -253,6 +253,9 @@ def test_forged_frames_between_genuine_ones_change_nothing(db):
     samples = run(dec, msgs)
     assert samples == clean
     assert dec.rejected == {"counter_sequence": 240, "counter_repeated": 120, "counter_invalid": 120, "crc": 120}
+    # a second sender's pattern (ecu.input_guard: stale counters, repeats with other data) is
+    # flagged; six frames per cycle in a burst are not yet a flood (3x the cycle + FLOOD_BURST)
+    assert dec.conflicts == [dbc.ENGINE_DATA, dbc.ISG_DATA] and dec.floods == []
 
 
 def test_jitter_does_not_change_dt_or_pairing(db):

@@ -492,5 +492,13 @@ class Store:
         sql = f"SELECT {', '.join(COLUMNS)} FROM starts" + (" WHERE status = ?" if status else "")
         return [row_dict(r) for r in self.conn.execute(sql + " ORDER BY start_id", (status,) if status else ())]
 
+    def recent_learned(self, n: int) -> list[dict]:
+        """The learned values of the last n accepted starts, oldest first (no reports read)."""
+        if self.conn is None:
+            raise StoreError(f"{self.path}: the store is not open (load() first)")
+        rows = self.conn.execute(f"SELECT {', '.join(LEARNED)} FROM starts WHERE status = 'accepted' "
+                                 "ORDER BY start_id DESC LIMIT ?", (int(n),)).fetchall()
+        return [dict(zip(LEARNED, r)) for r in reversed(rows)]
+
     def apply(self, model: DrivetrainModel) -> DrivetrainModel:
         return model.with_learned(**self.learned) if self.learned else model
