@@ -73,7 +73,9 @@ def flood(frames, rate, t0, t1):
 def replay(frames, tmp_path=None, tick_s=0.02, tail_s=0.3, pipeline=None):
     """The ECU service over frames on their own clock: (events, EcuStatus values sent, service)."""
     bus, events = ReplayBus(), []
-    store = Store(tmp_path / "store.json") if tmp_path is not None else None
+    store = Store(tmp_path / "store.db") if tmp_path is not None else None
+    if store is not None:
+        store.load()
     svc = EcuService(bus, pipeline or EcuPipeline(), store=store, emit=events.append)
     t = None
     for msg in frames:
@@ -105,8 +107,8 @@ def test_masquerader_with_valid_crcs_is_a_conflict_and_nothing_is_learned(tmp_pa
         assert not r["params_accepted"], r["reasons"]
         assert any("EngineData input conflict" in why for why in r["reasons"]), r["reasons"]
     assert svc.pipeline.model_source == "nominal"          # the ESKF never switched to a learned set
-    saved = json.loads((tmp_path / "store.json").read_text())
-    assert saved["learned"] is None and [h["params_accepted"] for h in saved["history"]] == [False, False]
+    assert svc.store.learned is None
+    assert [bool(h["params_accepted"]) for h in svc.store.starts() if h["status"] != "aborted"] == [False, False]
     flagged = [s for s in status if int(s["FaultFlags"]) & FaultFlag.INPUT_CONFLICT]
     assert flagged and all(int(s["EcuState"]) == EcuState.FAULT for s in flagged)
 
@@ -164,7 +166,7 @@ def test_valid_crc_flood_is_shed_and_the_starts_are_still_reported(tmp_path):
     assert rejected["flood"] >= 0.99 * n and svc.decoder.counts["accepted"] <= len(real) * 2 / 3 + FLOOD_BURST + 30
     assert not kind(events, "start_aborted")
     assert any(int(s["FaultFlags"]) & FaultFlag.INPUT_FLOOD for s in status)
-    assert json.loads((tmp_path / "store.json").read_text())["learned"] is None
+    assert svc.store.learned is None and not svc.store.starts("accepted")
 
 
 def _pipeline_reports(model, starts=1, history=(), **pipeline):

@@ -8,6 +8,7 @@ import json
 import time
 
 from dbc import EcuState, FaultFlag
+from ecu.store import Store
 
 
 
@@ -19,7 +20,7 @@ def test_masquerader_on_the_bus_raises_input_conflict_and_nothing_is_stored(live
     """The issue's finding: for each real EngineData (counter c) a copy with c+1, valid CRC and
     engine speed ×1.02 at once.  Was: every start accepted and stored with i 2.0588.  Now: an
     InputConflict fault line, bit 9 and EcuState FAULT on EcuStatus, no start learned or stored."""
-    store = tmp_path / "store.json"
+    store = tmp_path / "store.db"
     ecu = live.ecu("--store", str(store), "--max-starts", "2")
     attacker = live.spawn("tools.rig.attack", "masquerade")
     attacker.wait_for("ready", 30)
@@ -31,8 +32,8 @@ def test_masquerader_on_the_bus_raises_input_conflict_and_nothing_is_stored(live
     for r in reports:
         assert not r["params_accepted"], r
         assert any("input conflict" in why for why in r["reasons"]), r["reasons"]
-    saved = json.loads(store.read_text())
-    assert saved["learned"] is None and not any(h["params_accepted"] for h in saved["history"])
+    with Store(store) as saved:
+        assert saved.learned is None and saved.starts() and not saved.starts("accepted")
     flagged = [(f, s) for f, s in _flags(live) if f & FaultFlag.INPUT_CONFLICT]
     assert flagged and all(s == EcuState.FAULT for _, s in flagged)
 
