@@ -3,7 +3,10 @@ reordered frames, bursts of bad frames, floods, nodes that die mid-start, restar
 
 Bus tests run the real plant and ECU as processes (the `live` fixture: a private udp_multicast
 group per test) with `python -m tools.inject` as a man-in-the-middle relay: the plant sends on a
-group of its own, the relay forwards to the ECU's group with faults applied.  Truth for the
+group of its own, the relay forwards to the ECU's group with faults applied.  Where a test needs
+every start undisturbed, the plant's run is recorded first (`--log`) and replayed on its
+recorded clock by python-can's player, so a loaded machine cannot make the sender fall behind
+real time (those tests used to skip then).  Truth for the
 accuracy checks is `python -m plant --describe` (natural frequency: drivetrain_mode; the reduced
 parameters: reduced).  Faster checks of the same code paths run in-process on a replayed clock
 (test_reliability_replay.py); the store under SIGKILL and bad files: test_reliability_files.py.
@@ -52,6 +55,21 @@ def spawn(live, name: str, module: str, *args: str) -> Proc:
     proc = Proc(name, [module, *args])
     live.procs.append(proc)
     return proc
+
+
+def recorded_plant(tmp_path, name: str, *args: str) -> tuple[Path, dict]:
+    """The plant's run written as a candump log first (`--log`: simulated off the bus, so a
+    loaded machine cannot make it fall behind real time), and its `done` line."""
+    log = tmp_path / f"{name}.log"
+    out = subprocess.run([sys.executable, "-m", "plant", "--initial-rest", "0.2", *args, "--log", str(log)],
+                         cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120, check=True)
+    return log, [json.loads(line) for line in out.stdout.splitlines() if line.startswith("{")][-1]
+
+
+def replay_plant(live, name: str, group: str, log: Path) -> Proc:
+    """The recorded plant run sent on `group` at its recorded timing (python-can's player: a
+    frame per 10 ms slot and nothing to compute, where the live plant simulates each cycle)."""
+    return spawn(live, name, "can.player", *bus_args("udp_multicast", group), str(log))
 
 
 def relay(live, name, in_group, out_group, *faults) -> Proc:
@@ -110,7 +128,7 @@ def narrow_dbc(path: Path) -> Path:
 
 # ---- faults on the bus ------------------------------------------------------------------------
 
-def test_lost_late_duplicated_reordered_frames(live, truth):
+def test_lost_late_duplicated_reordered_frames(live, truth, tmp_path):
     """One plant, three relays, three ECUs: clean; ±5 ms jitter + 5 % duplicates + 5 % reordered;
     the same plus 10 % of the input frames lost (all seeded alike).  The ECUs see the very same
     plant run, so the clean error is measured on exactly the frames the faulty ones lose."""
@@ -123,9 +141,11 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     relays = {k: relay(live, f"inject-{k}", plant_group, g, "--seed", "1", *faults[k]) for k, g in groups.items()}
     for p in [*ecus.values(), *relays.values()]:
         p.wait_for("ready", 30)
-    plant = spawn(live, "plant", "plant", *bus_args("udp_multicast", plant_group),
-                  "--initial-rest", "0.2", "--starts", "2", "--idle", "0.3")
-    done = plant.wait_for("done", 40)
+    # the plant's run recorded, then replayed on its recorded clock: the live plant fell behind
+    # real time on a loaded machine (an input timeout aborted a start and the test had to skip)
+    log, done = recorded_plant(tmp_path, "plant", "--starts", "2", "--idle", "0.3")
+    player = replay_plant(live, "player", plant_group, log)
+    assert player.popen.wait(40) == 0, player.stderr()
     for ecu in ecus.values():
         wait_outcomes(ecu, 2, 5)
     time.sleep(0.25)                        # one more EcuStatus after the last input frame
@@ -137,8 +157,8 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     print("outcomes:", {k: [(r["event"], r.get("reason") or r.get("reasons")) for r in res] for k, res in results.items()})
     print("faults:", {k: e.of_kind("fault") for k, e in ecus.items()})
 
-    # every start has an outcome, every outcome a named reason if no result; an input timeout
-    # also aborts a clean start when the plant falls behind real time on a loaded machine
+    # every start has an outcome, every outcome a named reason if no result (a relay or ECU
+    # starved by the OS can still time an input out)
     for k, res in results.items():
         assert len(res) == 2, f"{k}: {res}"
         assert all(r["event"] == "report" or r["reason"] for r in res)
@@ -147,8 +167,7 @@ def test_lost_late_duplicated_reordered_frames(live, truth):
     clean, jitter, lossy = results["clean"], results["jitter"], results["lossy"]
     assert summary["clean"]["frames"]["rejected_total"] == 0 and summary["clean"]["frames"]["lost_frames"] == 0
     both = [i for i in range(2) if clean[i]["event"] == jitter[i]["event"] == "report"]
-    if not both:
-        pytest.skip(f"the plant fell behind real time (late cycles: {done['late_cycles']}): no undisturbed start")
+    assert both, f"no start reported by both the clean and the jittered ECU: {results}"
 
     # jitter, duplicates and reordering: the decoder hands the estimator the same samples (the
     # frame counts below prove it), but the start detector steps on the frames' receive
@@ -363,7 +382,7 @@ def test_bad_frame_bursts_unknown_id_flood_error_and_remote_frames(live, truth, 
     assert ports == {"tcp_listen": [], "tcp": [], "udp": [43113]}, ports
 
 
-def test_plant_killed_mid_start_then_back(live, truth):
+def test_plant_killed_mid_start_then_back(live, truth, tmp_path):
     """SIGKILL the plant while it cranks: both input timeouts within 3 input cycles plus one tick,
     the start reported aborted, no result frames; a new plant's start is analysed normally."""
     ecu = live.ecu()
@@ -392,8 +411,10 @@ def test_plant_killed_mid_start_then_back(live, truth):
     assert down[-1]["EcuState"] == EcuState.FAULT
     assert not any(name in frames for name in (dbc.ECU_RESONANCE, dbc.ECU_RESONANCE_BAND,
                                                dbc.ECU_LEARNED_PARAMS_1, dbc.ECU_LEARNED_PARAMS_2))
-    # the plant comes back
-    live.plant("--starts", "1", "--idle", "0.3")
+    # the plant comes back: its run recorded, then replayed on its recorded clock (a live plant
+    # fell behind real time on a loaded machine and the start was aborted by an input timeout)
+    log, _ = recorded_plant(tmp_path, "plant-back", "--starts", "1", "--idle", "0.3")
+    replay_plant(live, "plant-back", live.group, log)
     deadline = time.monotonic() + 20
     while time.monotonic() < deadline:
         outcome = [e for e in ecu.events if e.get("start_id") == 2 and e["event"] in ("report", "start_aborted")]
@@ -401,10 +422,6 @@ def test_plant_killed_mid_start_then_back(live, truth):
             break
         time.sleep(0.05)
     assert outcome, f"no outcome for the restarted plant's start; ECU events: {ecu.events[-8:]}"
-    if outcome[0]["event"] == "start_aborted" and "timeout" in outcome[0]["reason"]:
-        # an input timeout also aborts a clean start when the restarted plant falls behind real
-        # time on a loaded machine (as in test_lost_late_duplicated_reordered_frames)
-        pytest.skip(f"the restarted plant fell behind real time: {outcome[0]['reason']}")
     report = ecu.wait_for("report", 1)
     assert ecu.wait_for("fault_cleared", 1)
     assert report["start_id"] == 2 and report["params_accepted"], report
