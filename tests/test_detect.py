@@ -16,7 +16,7 @@ from ecu.pipeline import EcuPipeline, StartReport
 from ecu.plausibility import Plausibility, jump_reason
 from ecu.service import EcuService
 from ecu.store import Store
-from tools.rig.replay_bus import ReplayBus
+from tools.rig.replay_bus import ReplayBus, drive
 
 DB = dbc.load()
 ENG = DB.get_message_by_name(dbc.ENGINE_DATA).frame_id
@@ -77,16 +77,7 @@ def replay(frames, tmp_path=None, tick_s=0.02, tail_s=0.3, pipeline=None):
     if store is not None:
         store.load()
     svc = EcuService(bus, pipeline or EcuPipeline(), store=store, emit=events.append)
-    t = None
-    for msg in frames:
-        t = msg.timestamp + tick_s if t is None else t
-        while msg.timestamp > t:
-            svc.tick(t)
-            t += tick_s
-        bus.append(msg)
-    for _ in range(int(tail_s / tick_s) + 1):
-        svc.tick(t)
-        t += tick_s
+    drive(svc, bus, frames, tick_s, int(tail_s / tick_s) + 1)
     status = [DB.decode_message(STATUS, m.data, decode_choices=False) for m in bus.sent if m.arbitration_id == STATUS]
     return events, status, svc
 

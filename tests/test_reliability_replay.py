@@ -10,7 +10,7 @@ import pytest
 
 import dbc
 from dbc import FaultFlag
-from tools.rig.replay_bus import ReplayBus
+from tools.rig.replay_bus import ReplayBus, drive
 
 CYCLE_MS, TICK_MS = 10.0, 20.0
 
@@ -24,16 +24,7 @@ def replay(frames, tick_s=0.02, tail_s=0.2):
 
     bus, events = ReplayBus(), []
     svc = EcuService(bus, EcuPipeline(), emit=events.append)
-    t = None
-    for msg in frames:
-        t = msg.timestamp + tick_s if t is None else t
-        while msg.timestamp > t:
-            svc.tick(t)
-            t += tick_s
-        bus.append(msg)
-    for _ in range(int(tail_s / tick_s) + 1):
-        svc.tick(t)
-        t += tick_s
+    drive(svc, bus, frames, tick_s, int(tail_s / tick_s) + 1)
     return events, bus.sent, svc
 
 

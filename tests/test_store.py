@@ -21,7 +21,7 @@ import pytest
 
 import dbc
 from ecu.store import Store, StoreCorrupt, StoreError, StoreLocked, read_store
-from tools.rig.replay_bus import ReplayBus
+from tools.rig.replay_bus import ReplayBus, drive
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -50,16 +50,7 @@ def _life(frames, store: Store, bus=None, tick_s=0.02):
 
     bus, events = (bus if bus is not None else ReplayBus()), []
     svc = EcuService(bus, EcuPipeline(), store=store, emit=events.append)
-    t = None
-    for msg in frames:
-        t = msg.timestamp + tick_s if t is None else t
-        while msg.timestamp > t:
-            svc.tick(t)
-            t += tick_s
-        bus.append(msg)
-    for _ in range(20):
-        svc.tick(t)
-        t += tick_s
+    drive(svc, bus, frames, tick_s, 20)
     return events, bus.sent, svc
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections import deque
 
-__all__ = ["ReplayBus"]
+__all__ = ["ReplayBus", "drive"]
 
 
 class ReplayBus:
@@ -47,3 +47,22 @@ class ReplayBus:
 
     def shutdown(self) -> None:
         pass
+
+
+def drive(service, bus: ReplayBus, frames, tick_s: float = 0.02, tail_ticks: int = 10) -> float:
+    """Hand `frames` to `bus` on their own clock, ticking `service` (an ecu.service.EcuService on
+    that bus) every `tick_s` s of it from the first frame on, then `tail_ticks` ticks more; the
+    clock after the last tick (s)."""
+    t = None
+    for msg in frames:
+        t = msg.timestamp + tick_s if t is None else t
+        while msg.timestamp > t:
+            service.tick(t)
+            t += tick_s
+        bus.append(msg)
+    t = 0.0 if t is None else t
+    for _ in range(tail_ticks):
+        service.tick(t)
+        t += tick_s
+    return t
+
