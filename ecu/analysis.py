@@ -12,9 +12,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from . import cwt
-from .identify import gear_ratio_from_speeds
+from .identify import kinematic_ratio
 from .kernels import support_rows
-from .learning import (LearningBounds, LearningResult, lstsq, fit_chain_damping, fit_engine_side, fit_isg_side,
+from .learning import (LearningBounds, LearningResult, fit_chain_damping, fit_engine_side, fit_isg_side,
                        shift_means, two_dof_mode)
 from .model import DrivetrainModel
 
@@ -141,47 +141,6 @@ REST_DAMPING_T = 2.0         # |t| of the chain's fitted rest damping below whic
 # drivetrains' clean Keq error 0.48 -> 0.50 % and the noisy natural frequency max 3.68 -> 3.85 %
 REST_COMPLIANCE = 0.1
 MAX_CORRECTION_SIGMA = 0.5   # rad/s: about the ESKF fill's own error for a lost engine speed (0.6)
-
-
-# the gear's flank is known where the shaft torque exceeds this share of the window's largest:
-# near zero torque the teeth may float in the backlash gap, the angles then differ by up to 2·θg
-FLANK_LOAD_SHARE = 0.1
-
-
-def kinematic_ratio(m_e, m_i, u, fired, lost, ts: float, inertia_isg: float, gear_ratio: float,
-                    backlash: bool = True):
-    """(i, σ_i): the gear ratio from the angles the two shafts turned while fired, or (None, None)
-    where the speeds do not give one (ecu.identify.gear_ratio_from_speeds: a ratio that is not
-    constant; fewer than 20 usable samples).
-
-    The angles differ by the chain's twist, a_I = i·(a_E − θ) + c, and a fired window of ~0.6 s
-    starts under the crank's load: its twist changes by ~0.1 rad over ~50 rad turned (0.2-0.4 %
-    of i on the foreign simulator's starts).  The twist is the shaft torque over Keq plus the
-    backlash flank's offset, and the shaft torque is T_shf = i·(J_ISG·ω̇_ISG − T_ISG), so a_I is
-    regressed on a_E, T_ISG, ω̇_ISG and one offset per flank (the twist's coefficients free: the
-    model's J_ISG and i only say which flank is loaded); with `backlash` only over the samples
-    whose |T_shf| is above FLANK_LOAD_SHARE of the window's largest.  i is a_E's coefficient, σ_i
-    its standard error."""
-    _, why = gear_ratio_from_speeds(m_e, m_i, fired, lost, ts)
-    lost = np.asarray(lost, bool)
-    dm_i = np.r_[0.0, (m_i[2:] - m_i[:-2]) / (2 * ts), 0.0]
-    shaft = gear_ratio * (inertia_isg * dm_i - u)
-    shaft = np.convolve(shaft, np.ones(3) / 3, mode="same")      # the flank, not the rattle
-    ok = np.asarray(fired, bool) & ~lost & (np.asarray(m_e) > 0)
-    ok[0] = ok[-1] = False                  # ω̇ needs both neighbours
-    ok[1:-1] &= ~lost[:-2] & ~lost[2:]
-    peak = float(np.max(np.abs(shaft[1:-1]))) if len(shaft) > 2 else 0.0
-    if backlash:
-        ok &= np.abs(shaft) > FLANK_LOAD_SHARE * peak
-    if why is not None or ok.sum() < 20:
-        return None, None
-    a_e, a_i = np.cumsum(m_e) * ts, np.cumsum(m_i) * ts
-    flanks = [f for f in (shaft > 0, shaft < 0) if f[ok].any()]
-    x = np.column_stack([a_e, u, dm_i] + [f.astype(float) for f in flanks])[ok]
-    g, cov, _ = lstsq(x, a_i[ok])
-    if not (np.isfinite(g[0]) and g[0] > 0 and np.isfinite(cov[0, 0])):
-        return None, None
-    return float(g[0]), float(math.sqrt(max(cov[0, 0], 0.0)))
 
 
 def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:

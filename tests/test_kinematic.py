@@ -1,11 +1,11 @@
-"""The gear ratio from the speeds (ecu.analysis.kinematic_ratio) and the two-sender rule that
+"""The gear ratio from the speeds (ecu.identify.kinematic_ratio) and the two-sender rule that
 switches it on (tools.replay.two_senders).  Pure functions, synthetic signals."""
 import math
 from types import SimpleNamespace
 
 import numpy as np
 
-from ecu.analysis import kinematic_ratio
+from ecu.identify import kinematic_ratio
 from ecu.resample import Grid
 from tools.replay import two_senders
 
