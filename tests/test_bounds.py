@@ -2,6 +2,7 @@
 cycle times, the ECU's retained reports.  Each test fails on the code before the fix."""
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import subprocess
@@ -73,16 +74,17 @@ def test_line_less_2gb_log_is_refused_in_bounded_memory(tmp_path, cli, ext):
     assert rss_mb is not None and rss_mb < RSS_LIMIT_MB, f"peak RSS {rss_mb} MB"
 
 
-def plant_log(tmp_path: Path, ext: str) -> tuple[Path, int]:
+def write_plant_log(path: Path, *args: str) -> None:
+    """python -m plant --log PATH ARGS in this process, its JSON lines discarded."""
     from plant.__main__ import main as plant_main
 
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+        assert plant_main(["--log", str(path), *args]) == 0
+
+
+def plant_log(tmp_path: Path, ext: str) -> tuple[Path, int]:
     path = tmp_path / f"plant{ext}"
-    with open(os.devnull, "w") as null:
-        old, sys.stdout = sys.stdout, null
-        try:
-            assert plant_main(["--log", str(path), "--starts", "1", "--idle", "0.2"]) == 0
-        finally:
-            sys.stdout = old
+    write_plant_log(path, "--starts", "1", "--idle", "0.2")
     n = sum(len(c) for c in LogSource([path]))
     assert n > 500
     return path, n
@@ -294,15 +296,9 @@ def test_peak_rss_stays_flat_over_many_starts():
 
 
 def test_offline_analysis_still_returns_every_start(tmp_path):
-    from plant.__main__ import main as plant_main
     from tools.analyze import analyze_logs
 
     log = tmp_path / "many.log"
-    with open(os.devnull, "w") as null:
-        old, sys.stdout = sys.stdout, null
-        try:
-            assert plant_main(["--log", str(log), "--starts", "20", "--idle", "0.3"]) == 0
-        finally:
-            sys.stdout = old
+    write_plant_log(log, "--starts", "20", "--idle", "0.3")
     result = analyze_logs(log)
     assert [s.start_id for s in result.starts] == list(range(1, 21))

@@ -159,6 +159,17 @@ def _ecu(*args, timeout=60):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV)
 
 
+def _first_events(*args, n=2):
+    """The ECU's first n JSON lines, then SIGTERM: (events, exit status)."""
+    p = _ecu(*args)
+    try:
+        events = [json.loads(p.stdout.readline()) for _ in range(n)]
+    finally:
+        p.terminate()
+        p.communicate(timeout=30)
+    return events, p.returncode
+
+
 def test_a_second_ecu_process_on_the_same_store_refuses_to_start(tmp_path):
     path = _db(tmp_path)
     first = _ecu("--store", str(path))
@@ -226,13 +237,7 @@ def test_a_corrupt_store_is_moved_aside_never_overwritten(tmp_path, case):
 def test_the_ecu_moves_a_corrupt_store_aside_and_says_so(tmp_path):
     path = _db(tmp_path)
     path.write_bytes(b"SQLite format 3\x00" + b"\x00" * 3000)
-    p = _ecu("--store", str(path))
-    try:
-        fault = json.loads(p.stdout.readline())
-        ready = json.loads(p.stdout.readline())
-    finally:
-        p.terminate()
-        p.communicate(timeout=30)
+    (fault, ready), _ = _first_events("--store", str(path))
     assert fault["event"] == "fault" and "corrupt store" in fault["fault"] and "nominal" in fault["fault"]
     assert Path(fault["moved_to"]).read_bytes() == b"SQLite format 3\x00" + b"\x00" * 3000
     assert ready["event"] == "ready" and ready["from_store"] is False
@@ -413,14 +418,8 @@ def test_the_cli_help_and_usage_errors():
 def test_the_ecu_imports_a_json_store_and_says_so(tmp_path):
     path = tmp_path / "learned.json"
     raw = _json_store(path)
-    p = _ecu("--store", str(path))
-    try:
-        migrated = json.loads(p.stdout.readline())
-        ready = json.loads(p.stdout.readline())
-    finally:
-        p.terminate()
-        p.communicate(timeout=30)
+    (migrated, ready), status = _first_events("--store", str(path))
     assert migrated["event"] == "store_migrated" and migrated["starts"] == 3, migrated
     assert Path(migrated["json_kept_as"]).read_bytes() == raw
     assert ready["event"] == "ready" and ready["from_store"] is True and ready["model"]["keq"] == 1590.0
-    assert p.returncode == 0 and read_store(path)["last_start_id"] == 3
+    assert status == 0 and read_store(path)["last_start_id"] == 3
