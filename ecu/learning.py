@@ -204,7 +204,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
     estimate's σ) through pseudo-rows.  lost_isg[j]: the ISG speed and torque at j are estimates;
     their errors are unknowns tied to the rows around j (lost_isg_columns; iterated, since their
     coefficients hold J_ISG and β).
-    gear_ratio: i known (the speeds' kinematic ratio, ecu.identify.gear_ratio_from_speeds), so
+    gear_ratio: i known (the speeds' kinematic ratio, ecu.identify.kinematic_ratio), so
     β = α/i and one twist regressor Ā_E − Ā_I/i replaces the two angles; the results keep the
     free layout (β's σ follows α's; i's standard error is 0 here, the caller's estimate holds it).
     """
@@ -285,11 +285,11 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
         jac = np.insert(np.eye(len(g)), 2, 0.0, axis=0)
         jac[2, 1] = 1.0 / gear_ratio
         g, cov = jac @ g, jac @ cov @ jac.T
-        cols.insert(2, None)
+    n_cols = len(cols) + fixed               # the regressors in the free layout (β's column back)
     j = 1.0 / g[0]
     gamma, delta = (g[3] * j, g[4] * j) if damping else ((g[3] * j, 0.0) if chain_damping_ratio is not None
                                                          else (0.0, 0.0))
-    theta = np.array([j, g[1] * j, g[2] * j, g[len(cols)] * j, gamma, delta])
+    theta = np.array([j, g[1] * j, g[2] * j, g[n_cols] * j, gamma, delta])
     keq = g[1] ** 2 / (g[0] * g[2])
     z = np.zeros(len(g) - 3)
     std = {
@@ -303,7 +303,7 @@ def fit_isg_side(ts: float, engine_speed, isg_speed, isg_torque, rows_mask, damp
             z[3] = 1.0
             stats.update(rest_damping_t=float(g[3] / max(_std(z, cov), 1e-300)))
         if engine_timing:
-            q = len(cols) - 1
+            q = n_cols - 1
             tau = g[q] / g[1]
             jac = np.zeros(len(g))
             jac[1], jac[q] = -tau / g[1], 1.0 / g[1]
