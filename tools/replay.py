@@ -26,9 +26,10 @@ TIMEOUT_CYCLES = 3.0
 # from two messages the learning looks for the engine speed's timing within it (ecu.analysis,
 # AnalysisConfig.max_timing_s; --no-estimate-timing: the timestamps as they are) and takes i from
 # the speeds' ratio (AnalysisConfig.kinematic_gear_ratio: the timing biases i = α/β).  foreign-sim,
-# 28 starts, informed: Keq 4.53 -> 2.37 %, J_ISG 4.31 -> 3.88 % with the timing fitted (the
-# estimate 0.15-0.23 ms against the true 0.13-0.23); with i = α/β instead the timing fit had made
-# the 14 noisy starts worse (Keq 3.11 -> 4.98 %: the free α/β traded against it)
+# 28 starts, timestamps as they are -> timing fitted: informed Keq 3.52 -> 2.19 %, J_ISG 4.31 ->
+# 4.17, J_ICE 4.29 -> 3.89, natural frequency 1.09 -> 1.20; blind Keq 3.76 -> 1.84, J_ISG 3.24 ->
+# 4.28, natural 1.43 -> 1.69 (the estimate 0.15-0.23 ms against the true 0.13-0.23).  With i = α/β
+# instead, the timing fit had made the 14 noisy starts worse (Keq 3.11 -> 4.98 %)
 MAX_TIMING_S = 2e-3
 # how a mapped role's signal was sampled (ecu.resample): speeds from tooth counts are means over
 # the sender's period; a torque on the bus is the controller's value at the sample instant.

@@ -46,7 +46,8 @@ KNOWN = (
     "than the MCU's (lower envelopes of the latencies 0.57 against 0.38 ms), which the timestamps cannot "
     "tell; 0.3 ms moves Keq by ~12 % on a 15 Hz drivetrain. With two senders the learning fits it and takes "
     "i from the speeds' ratio (the free α/β had absorbed part of the timing: i 0.17 % off, max 0.66); "
-    "`--no-estimate-timing` trusts the timestamps (informed Keq 4.53 %, J_ISG 4.31 % instead of 2.19 / 4.17).",
+    "`--no-estimate-timing` trusts the timestamps: informed Keq 3.52 %, J_ISG 4.31 %, natural 1.09 % instead of "
+    "2.19 / 4.17 / 1.20; blind Keq 3.76, J_ISG 3.24, natural 1.43 instead of 1.84 / 4.28 / 1.69.",
     "- **The natural frequency's floor**: the 2-DOF model with the exact reduced parameters is 0.80 % "
     "(max 1.93) off the 6-DOF mode 2 on these starts.",
     "- **White speed noise** (0.2-1.0 rad/s per sample): its integral, the angle, random-walks, an "
