@@ -11,7 +11,7 @@ NETNS := $(shell test -x ../shared/tools/in-private-netns && echo ../shared/tool
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test,mf4,parquet,auth]'   # the extras too: tests/test_extras.py, tests/test_secoc.py
+	$(PY) -m pip install -q -e '.[test,mf4,parquet,auth,fleet]'   # the extras too: tests/test_extras.py, tests/test_secoc.py, tests/test_fleet.py
 	touch $@
 
 install: $(VENV)/.installed
