@@ -12,7 +12,9 @@ overruns not starved, starts reported, none learned; tools/bench/flood.py), deco
 ``cantools decode``, on a generated candump log), analysis (a long log with many starts),
 store (one start's write into a 100,000-start SQLite store, p50/p99/max, as the ECU writes
 (WAL, synchronous=NORMAL) and with an fsync per write (FULL); its opening),
-memory (an in-process ECU pipeline's peak RSS over 1,000 starts).
+memory (an in-process ECU pipeline's peak RSS over 1,000 starts),
+fleet (python -m tools.fleet: starts/s on 1 and 2 workers, cost per start at 10/100/1,000 logs,
+worker RSS, Dask LocalCluster vs the pool, a re-run with nothing changed; tools/bench/fleet.py).
 
 Every figure is a ratio, a rate or a percentile measured in this run: the machine is shared
 and noisy, so compare within a run, not across runs.  The bus and load sections open
@@ -37,7 +39,7 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis", "store", "memory")
+SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis", "store", "memory", "fleet")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
@@ -55,7 +57,9 @@ def _config(args) -> dict:
             "secoc_frames": 2_000 if quick else 20_000, "secoc_repeat": 3 if quick else 7,
             "store_writes": 200 if quick else 2000,
             "memory_starts": 40 if quick else 1000,
-            "flood_rate": 10000.0, "flood_starts": 1 if quick else 3}
+            "flood_rate": 10000.0, "flood_starts": 1 if quick else 3,
+            "fleet": dict(sizes=(2, 4, 8), throughput_logs=4, base=2, repeats=1) if quick else
+                     dict(sizes=(10, 100, 1000), throughput_logs=100, base=8, repeats=2)}
 
 
 # --------------------------------------------------------------------------- sections
@@ -111,6 +115,11 @@ def run_store(cfg, tmp):
 def run_memory(cfg, tmp):
     from tools.bench.memory import rss_over_starts
     return rss_over_starts(cfg["memory_starts"])
+
+
+def run_fleet(cfg, tmp):
+    from tools.bench.fleet import fleet_scaling
+    return fleet_scaling(tmp / "fleet", **cfg["fleet"])
 
 
 NEEDS_BUS = {"bus", "load", "flood"}
@@ -255,6 +264,8 @@ def table(r: dict, cfg: dict) -> str:
     if "x_realtime" in p:
         row("plant", f"simulated s per wall s (step {p['step_ms']} ms)", f"{p['x_realtime']}x ({p['simulated_s']} s in "
             f"{p['run_wall_s']} s; set-up {p['setup_s']} s)")
+    from tools.bench.fleet import table_rows as fleet_rows
+    rows += fleet_rows(r.get("fleet", {}))
     for t in r.get("targets", []):
         status = target_status(t)
         row("target", t["target"], f"{status}: {_f(t['figure'])}" + (f" ({t['note']})" if t.get("note") else ""))
@@ -307,7 +318,7 @@ def main(argv=None) -> int:
     results = {"meta": _meta(args, cfg)}
     runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load, "flood": run_flood,
                "decode": run_decode, "analysis": run_analysis, "store": run_store,
-               "memory": run_memory}
+               "memory": run_memory, "fleet": run_fleet}
     try:
         for name in SECTIONS:
             if name not in args.sections:

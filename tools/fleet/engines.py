@@ -84,6 +84,26 @@ def check_options(options) -> None:
     analyze_logs([], _database(options.dbc), params=options.params, **options.kwargs())
 
 
+def warm_up(hold_s: float = 0.0, log: str | None = None) -> int:
+    """Import the analysis and analyse ``log`` once (a worker's fixed costs: imports, the
+    DBC, first-call caches); return the worker's pid.  hold_s keeps the worker busy so that a
+    pool's next warm-up task goes to another worker."""
+    pin_blas_threads()
+    import tools.analyze  # noqa: F401
+    if log is not None:
+        from tools.fleet.discover import AnalysisOptions
+        analyse_log(log, AnalysisOptions())
+    time.sleep(hold_s)
+    return os.getpid()
+
+
+def pool(workers: int | None = None):
+    """A ProcessPoolExecutor of ``workers`` processes (default: every core), BLAS pinned."""
+    from concurrent.futures import ProcessPoolExecutor
+    return ProcessPoolExecutor(max(1, workers or os.cpu_count() or 1), mp_context=_context(),
+                               initializer=pin_blas_threads)
+
+
 def died(exc: BaseException) -> dict:
     """The result of a task whose worker failed (killed, out of memory, not importable)."""
     return {"starts": [], "aborted": 0, "warnings": [], "why_no_start": None, "cacheable": False,
@@ -98,13 +118,12 @@ def _context():
 def pool_results(tasks: list, workers: int | None = None, executor=None):
     """Yield (index, result) for tasks [(path, options)] on a process pool of ``workers``
     (default: every local core), or on a given ``executor``."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import as_completed
     if not tasks:
         return
     own = executor is None
     if own:
-        n = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
-        executor = ProcessPoolExecutor(n, mp_context=_context(), initializer=pin_blas_threads)
+        executor = pool(min(workers or os.cpu_count() or 1, len(tasks)))
     try:
         futures = {executor.submit(analyse_log, str(p), o): i for i, (p, o) in enumerate(tasks)}
         for fut in as_completed(futures):

@@ -1,0 +1,221 @@
+"""The fleet section of tools.bench: python -m tools.fleet's throughput, scaling and cache.
+
+The fleet: ``base`` logs written by ``python -m plant --log`` (``starts`` starts each, seeds
+1…base, speed noise on), copied to ``max(sizes)`` logs of 20 per vehicle, copy k with its
+timestamps moved by k days, so that every file has its own content (the cache and the
+identical-file rule see different logs) and is analysed in full.
+
+Measured, side by side in one run (warm pools: the start-up of a pool or a cluster is its own
+figure; the machine is shared, so compare within the run):
+
+* throughput (starts/s) on 1 and 2 pool workers over the same ``throughput_logs`` logs, the
+  speed-up and the efficiency (speed-up / workers);
+* the cost per start (wall, and the workers' CPU) at each of ``sizes`` logs on 2 workers;
+* every worker's peak RSS (VmHWM) after the smallest and after the largest run;
+* the Dask LocalCluster (2 processes, 1 thread each) against the pool on the same logs;
+* a re-run with nothing changed against the first run, both with the cache: in-process
+  (run_fleet + the table), and the CLI as a user runs it (a fresh interpreter: imports,
+  hashing pre-check, cache reads, the table);
+* what 100,000 starts need on N workers, from these figures.
+"""
+from __future__ import annotations
+
+import re
+import shutil
+import time
+from pathlib import Path
+
+from tools.bench.offline import PY, run_child
+
+_STAMP = re.compile(rb"^\((\d+)\.(\d+)\)", re.M)
+DAY_S = 86400
+LOGS_PER_VEHICLE = 20
+
+
+def _shifted(text: bytes, offset_s: int) -> bytes:
+    """Candump -L text with every timestamp moved by offset_s (whole seconds: exact)."""
+    return _STAMP.sub(lambda m: b"(%d.%s)" % (int(m.group(1)) + offset_s, m.group(2)), text)
+
+
+def make_fleet(tmp: Path, n_logs: int, base: int, starts: int) -> tuple[Path, dict]:
+    """tmp/fleet/veh_NNN/dayNNN.log (see the module docstring); (root, timings)."""
+    tmp.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    bases, gen = [], []
+    for seed in range(1, base + 1):
+        path = tmp / f"base{seed}.log"
+        gen.append(run_child([PY, "-m", "plant", "--log", str(path), "--starts", str(starts), "--seed", str(seed),
+                              "--speed-noise-rpm", "0.5"]))
+        bases.append(path.read_bytes())
+    t1 = time.perf_counter()
+    root = tmp / "fleet"
+    if root.exists():
+        shutil.rmtree(root)
+    for k in range(n_logs):
+        folder = root / f"veh_{k // LOGS_PER_VEHICLE:03d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / f"day{k % LOGS_PER_VEHICLE:03d}.log").write_bytes(_shifted(bases[k % base], k * DAY_S))
+    return root, {"plant_s": round(t1 - t0, 2), "plant_s_per_start": round(sum(g["wall_s"] for g in gen)
+                                                                           / (base * starts), 3),
+                  "copy_s": round(time.perf_counter() - t1, 2), "log_kb": round(len(bases[0]) / 1024, 1)}
+
+
+def _warm_pool(workers: int, log: Path):
+    """A pool of ``workers`` processes, each having analysed ``log`` once; (executor, start-up s)."""
+    from tools.fleet.engines import pool, warm_up
+    t0 = time.perf_counter()
+    ex = pool(workers)
+    pids = {f.result() for f in [ex.submit(warm_up, 0.5, str(log)) for _ in range(workers)]}
+    return ex, round(time.perf_counter() - t0, 2), len(pids)
+
+
+def _measure(fleet_run, label: str) -> dict:
+    starts = fleet_run.starts
+    rss = fleet_run.worker_peak_rss_mb
+    return {"label": label, "logs": fleet_run.logs, "starts": starts, "analysed": fleet_run.analysed,
+            "wall_s": round(fleet_run.wall_s, 3),
+            "starts_per_s": round(starts / fleet_run.wall_s, 2) if fleet_run.wall_s else None,
+            "wall_ms_per_start": round(1e3 * fleet_run.wall_s / starts, 2) if starts else None,
+            "worker_cpu_ms_per_start": round(1e3 * fleet_run.task_cpu_s / starts, 2) if starts else None,
+            "cores_obtained": round(fleet_run.task_cpu_s / fleet_run.wall_s, 2) if fleet_run.wall_s else None,
+            "worker_peak_rss_mb": sorted(rss.values()), "errors": fleet_run.errors}
+
+
+def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, base: int = 8,
+                  starts: int = 2, repeats: int = 2) -> dict:
+    """All the figures of the module docstring, as a dict."""
+    from tools.fleet import discover
+    from tools.fleet.runner import run_fleet
+    from tools.fleet.table import write_table
+    root, gen = make_fleet(tmp, max(sizes), base, starts)
+    entries = discover.discover(root, discover.AnalysisOptions())
+    out = {"fleet": {"logs": len(entries), "starts_per_log": starts, "base_logs": base, **gen}}
+
+    warm = tmp / "base1.log"
+    ex1, up1, _ = _warm_pool(1, warm)
+    ex2, up2, _ = _warm_pool(2, warm)
+    try:
+        # 1 and 2 workers alternately, the best of `repeats` each: the other processes on a
+        # shared machine only ever slow a run down
+        runs = {1: [], 2: []}
+        for _ in range(repeats):
+            for n, ex in ((1, ex1), (2, ex2)):
+                runs[n].append(_measure(run_fleet(entries[:throughput_logs], None, executor=ex), f"{n} worker(s)"))
+        one, two = (max(runs[n], key=lambda m: m["starts_per_s"]) for n in (1, 2))
+        out["startup_s"] = {"pool_1_worker": up1, "pool_2_workers": up2}
+        out["throughput"] = {"1": one, "2": two, "repeats": repeats,
+                             "speedup": round(two["starts_per_s"] / one["starts_per_s"], 3),
+                             "efficiency": round(two["starts_per_s"] / one["starts_per_s"] / 2, 3)}
+        per_size, cache = [], tmp / "bench.cache.sqlite"
+        for n in sizes:        # the largest with the cache: it is also the re-run's first run
+            per_size.append(_measure(run_fleet(entries[:n], cache if n == max(sizes) else None, executor=ex2),
+                                     f"{n} logs"))
+        out["sizes"] = per_size
+        ex1.shutdown()
+        out["dask"] = _dask_vs_pool(entries[:throughput_logs], ex2, warm, repeats)
+    finally:
+        ex1.shutdown()
+        ex2.shutdown()
+    # re-run with nothing changed: in-process, then the CLI in a fresh interpreter
+    table = tmp / "fleet.parquet"
+    t0 = time.perf_counter()
+    write_table(run_fleet(entries, cache).rows, table)
+    rerun_s = time.perf_counter() - t0
+    first_s = per_size[-1]["wall_s"]
+    cli = run_child([PY, "-m", "tools.fleet", str(root), "--out", str(table), "--cache", str(cache), "-q"])
+    cli_first_s = first_s + up2          # a CLI first run pays the pool's start-up too
+    out["rerun"] = {"logs": len(entries), "first_s": first_s, "rerun_in_process_s": round(rerun_s, 3),
+                    "rerun_in_process_pct": round(100 * rerun_s / first_s, 2),
+                    "cli_rerun_s": cli["wall_s"], "cli_rc": cli["rc"], "cli_first_s": round(cli_first_s, 2),
+                    "cli_rerun_pct": round(100 * cli["wall_s"] / cli_first_s, 2),
+                    "cache_kb_per_start": round(cache.stat().st_size / 1024 / max(1, per_size[-1]["starts"]), 2),
+                    "table_kb_per_start": round(table.stat().st_size / 1024 / max(1, per_size[-1]["starts"]), 3)}
+    out["peak_rss_mb"] = {"after_smallest": max(per_size[0]["worker_peak_rss_mb"], default=None),
+                          "after_largest": max(per_size[-1]["worker_peak_rss_mb"], default=None)}
+    out["projection"] = projection(out)
+    return out
+
+
+def _dask_vs_pool(entries, executor, warm: Path, repeats: int) -> dict:
+    """The same logs on a warm LocalCluster (2 processes) and on the warm 2-worker pool,
+    alternately, the best of ``repeats`` each."""
+    try:
+        import distributed
+    except ImportError:
+        return {"skipped": "dask.distributed not installed (pip install -e '.[fleet]')"}
+    from tools.fleet.engines import local_cluster, warm_up
+    from tools.fleet.runner import run_fleet
+    t0 = time.perf_counter()
+    with local_cluster(2) as cluster, distributed.Client(cluster) as client:
+        client.run(warm_up, 0.0, str(warm))
+        up = round(time.perf_counter() - t0, 2)
+        runs = {"pool": [], "dask": []}
+        for _ in range(repeats):
+            runs["pool"].append(_measure(run_fleet(entries, None, executor=executor), "pool, 2 workers"))
+            runs["dask"].append(_measure(run_fleet(entries, None, "dask", client=client),
+                                         "Dask LocalCluster, 2 processes"))
+    pool, dask = (min(runs[k], key=lambda m: m["wall_s"]) for k in ("pool", "dask"))
+    return {"startup_s": up, "run": dask, "pool": pool, "repeats": repeats,
+            "overhead_pct": round(100 * (dask["wall_s"] / pool["wall_s"] - 1), 1)}
+
+
+def projection(r: dict, starts: int = 100_000, workers=(1, 2, 16, 64)) -> dict:
+    """What ``starts`` starts need on N workers: the measured 1-worker throughput times N times
+    the measured 2-worker efficiency (an assumption beyond 2: more cores are not measured here)."""
+    t = r.get("throughput") or {}
+    one, eff = (t.get("1") or {}).get("starts_per_s"), t.get("efficiency")
+    if not one or not eff:
+        return {}
+    eta = {str(n): round(starts / (one * (1.0 if n == 1 else n * eff)) / 3600, 3) for n in workers}
+    rss = (r.get("peak_rss_mb") or {}).get("after_largest")
+    rr, per_log = r.get("rerun") or {}, (r.get("fleet") or {}).get("starts_per_log") or 1
+    # a re-run: the CLI's fixed cost (interpreter, imports) + the in-process cost per log
+    rerun_s = (rr["cli_rerun_s"] - rr["rerun_in_process_s"] + rr["rerun_in_process_s"] / rr["logs"]
+               * starts / per_log) if rr else None
+    return {"starts": starts, "hours_on_workers": eta, "worker_rss_mb": rss,
+            "cache_mb": round(starts * rr.get("cache_kb_per_start", 0) / 1024, 1),
+            "table_mb": round(starts * rr.get("table_kb_per_start", 0) / 1024, 1),
+            "rerun_s": None if rerun_s is None else round(rerun_s, 1)}
+
+
+def table_rows(f: dict) -> list[tuple]:
+    """The bench table's rows of the fleet section."""
+    if "throughput" not in f:
+        return []
+    rows, t = [], f["throughput"]
+    fl = f["fleet"]
+    rows.append(("fleet", "fleet (python -m plant --log, copies shifted by days)",
+                 f"{fl['logs']:,} logs x {fl['starts_per_log']} starts ({fl['log_kb']} KB a log) from "
+                 f"{fl['base_logs']} plant logs; pool start-up 1 / 2 workers {f['startup_s']['pool_1_worker']} / "
+                 f"{f['startup_s']['pool_2_workers']} s"))
+    rows.append(("fleet", f"throughput 1 / 2 workers ({t['1']['logs']} logs, {t['1']['starts']} starts)",
+                 f"{t['1']['starts_per_s']} / {t['2']['starts_per_s']} starts/s: {t['speedup']}x, "
+                 f"efficiency {t['efficiency']} (best of {t['repeats']}, alternately; the workers got "
+                 f"{t['1']['cores_obtained']} / {t['2']['cores_obtained']} cores, CPU per start "
+                 f"{t['1']['worker_cpu_ms_per_start']} / {t['2']['worker_cpu_ms_per_start']} ms)"))
+    for s in f["sizes"]:
+        rows.append(("fleet", f"{s['logs']:,} logs ({s['starts']:,} starts), 2 workers: wall / worker CPU per start",
+                     f"{s['wall_ms_per_start']} / {s['worker_cpu_ms_per_start']} ms ({s['wall_s']} s, "
+                     f"{s['cores_obtained']} cores obtained)"))
+    p = f["peak_rss_mb"]
+    rows.append(("fleet", "worker peak RSS after the smallest / largest run", f"{p['after_smallest']} / "
+                                                                              f"{p['after_largest']} MB"))
+    d = f.get("dask") or {}
+    if "skipped" in d:
+        rows.append(("fleet", "Dask LocalCluster", "not measured: " + d["skipped"]))
+    elif d:
+        rows.append(("fleet", f"Dask LocalCluster (2 processes) vs pool (2 workers), {d['run']['logs']} logs: wall",
+                     f"{d['run']['wall_s']} s vs {d['pool']['wall_s']} s ({d['overhead_pct']:+} %, best of "
+                     f"{d['repeats']}, alternately); cluster start-up {d['startup_s']} s"))
+    rr = f["rerun"]
+    rows.append(("fleet", f"re-run, nothing changed ({rr['logs']:,} logs): CLI / in-process vs first run",
+                 f"{rr['cli_rerun_s']} s of {rr['cli_first_s']} s ({rr['cli_rerun_pct']} %) / "
+                 f"{rr['rerun_in_process_s']} s of {rr['first_s']} s ({rr['rerun_in_process_pct']} %)"))
+    pr = f.get("projection") or {}
+    if pr:
+        eta = ", ".join(f"{n} workers {h:.2f} h" if h >= 1 else f"{n} workers {60 * h:.1f} min"
+                        for n, h in pr["hours_on_workers"].items())
+        rows.append(("fleet", f"{pr['starts']:,} starts need (measured 1-worker rate x N x 2-worker efficiency)",
+                     f"{eta}; {pr['worker_rss_mb']} MB RAM a worker, cache {pr['cache_mb']} MB, table "
+                     f"{pr['table_mb']} MB; a re-run with nothing changed ~{pr['rerun_s']} s"))
+    return rows
