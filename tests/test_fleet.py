@@ -54,6 +54,14 @@ def fleet(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def executor():
+    """One warm process pool of 2 for the tests that call run_fleet (a pool's start-up is ~1 s)."""
+    from tools.fleet.engines import pool
+    with pool(2) as ex:
+        yield ex
+
+
+@pytest.fixture(scope="module")
 def first(fleet, tmp_path_factory):
     """The CLI on the fleet, process pool of 2: (table path, its rows)."""
     out = tmp_path_factory.mktemp("out") / "starts.parquet"
@@ -111,24 +119,24 @@ def test_the_table_rows_are_tools_analyze_json_for_the_same_log(fleet, first):
         assert row["tool_version"].startswith("0.1.0+src.")
 
 
-def test_a_rerun_analyses_nothing_and_a_changed_file_again(fleet, tmp_path):
+def test_a_rerun_analyses_nothing_and_a_changed_file_again(fleet, tmp_path, executor):
     root = tmp_path / "fleet"
     shutil.copytree(fleet, root)
     entries = fd.discover(root, fd.AnalysisOptions())
     cache = tmp_path / "c.sqlite"
-    run1 = run_fleet(entries, cache, workers=2)
+    run1 = run_fleet(entries, cache, executor=executor)
     assert (run1.analysed, run1.cached, run1.starts, run1.errors) == (4, 0, 6, 1)
-    again = run_fleet(entries, cache, workers=2)
+    again = run_fleet(entries, cache, executor=executor)
     assert (again.analysed, again.cached) == (0, 4) and again.rows == run1.rows   # analysis_ms too: cached
     os.utime(root / "veh_a" / "day1.log")                       # touched, the same bytes: hashed, not analysed
     assert run_fleet(entries, cache).analysed == 0
     write_plant_log(root / "veh_b" / "day1.log", seed=7)        # new content
-    changed = run_fleet(entries, cache, workers=1)
+    changed = run_fleet(entries, cache, executor=executor)
     assert (changed.analysed, changed.cached) == (1, 3)
     old = [r["keq"] for r in run1.rows if r["source"] == "veh_b/day1.log"]
     assert [r["keq"] for r in changed.rows if r["source"] == "veh_b/day1.log"] != old
     other = dataclasses.replace(entries[0].options, vpo=12)    # other options: another key
-    assert run_fleet([dataclasses.replace(entries[0], options=other)], cache, workers=1).analysed == 1
+    assert run_fleet([dataclasses.replace(entries[0], options=other)], cache, executor=executor).analysed == 1
 
 
 OEM_DBC = """VERSION ""
@@ -168,7 +176,7 @@ def oem_log(src: Path, dst: Path, dbc_path: Path) -> Path:
     return dst
 
 
-def test_a_manifest_mixes_dbcs_with_their_maps(fleet, tmp_path):
+def test_a_manifest_mixes_dbcs_with_their_maps(fleet, tmp_path, executor):
     from ecu.model import DrivetrainModel
     (tmp_path / "oem.dbc").write_text(OEM_DBC)
     oem_log(fleet / "veh_a" / "day1.log", tmp_path / "logs" / "oem_day1.log", tmp_path / "oem.dbc")
@@ -181,7 +189,7 @@ def test_a_manifest_mixes_dbcs_with_their_maps(fleet, tmp_path):
     entries = fd.read_manifest(manifest, fd.AnalysisOptions())
     assert [(e.vehicle, e.source, e.options.dbc is None) for e in entries] == [
         ("car-2", "logs/oem_day1.log", False), ("car-1", "logs/ours_day1.log", True)]
-    rows = run_fleet(entries, None, workers=2).rows
+    rows = run_fleet(entries, None, executor=executor).rows
     ours = [r for r in rows if r["vehicle"] == "car-1"]
     oem = [r for r in rows if r["vehicle"] == "car-2"]
     assert len(ours) == len(oem) == 2 and all(r["error"] is None for r in rows)
@@ -233,6 +241,21 @@ def test_process_pool_and_dask_local_cluster_give_the_same_table(fleet, first):
         rows = run_fleet(entries, None, "dask", client=client).rows
     drop = lambda rs: [{k: v for k, v in r.items() if k not in VARYING} for r in complete(rs)[1]]
     assert drop(rows) == drop(first[1])
+
+
+def test_without_pyarrow_a_parquet_table_is_written_as_csv_and_said(first, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    written = write_table(first[1], tmp_path / "t.parquet")
+    assert written == tmp_path / "t.csv" and not (tmp_path / "t.parquet").exists()
+    assert "pyarrow is not installed: writing CSV" in capsys.readouterr().err
+    assert read_table(written) == complete(first[1])[1]
+
+
+def test_a_log_gone_after_discovery_is_its_error_row(fleet, tmp_path):
+    entries = fd.discover(fleet, fd.AnalysisOptions())
+    gone = dataclasses.replace(entries[0], path=tmp_path / "vanished.log")
+    run = run_fleet([gone], None)
+    assert run.analysed == 0 and [r["error"] for r in run.rows] == [f"{gone.path}: cannot read: No such file or directory"]
 
 
 def test_csv_and_parquet_hold_the_same_table(first, tmp_path):

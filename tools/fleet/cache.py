@@ -57,7 +57,7 @@ class ResultCache:
     def __init__(self, path):
         self.path = path
         try:
-            self.db = sqlite3.connect(":memory:" if path is None else str(path))
+            self.db = sqlite3.connect(":memory:" if path is None else str(path), timeout=30.0)
             self.db.executescript(_SCHEMA)
             self.by_path = {p: (s, m, i, h) for p, s, m, i, h in self.db.execute("SELECT * FROM files")}
         except sqlite3.Error as exc:

@@ -54,14 +54,18 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
     version = tool_version()
     cache = ResultCache(cache_path)
     try:
-        prints = {}
-        keys = []
+        prints, keys, unreadable = {}, [], {}
         for e in entries:
             if e.options not in prints:
                 prints[e.options] = options_fingerprint(e.options)
-            keys.append(cache.key(cache.content_hash(e.path), prints[e.options], version))
-        results = cache.get_many(set(keys))
-        run = FleetRun(rows=[], logs=len(entries), cached=sum(k in results for k in keys))
+            try:
+                keys.append(cache.key(cache.content_hash(e.path), prints[e.options], version))
+            except OSError as exc:      # gone or unreadable since it was found: its row says so
+                keys.append(f"unreadable:{e.path}")
+                unreadable[keys[-1]] = {"starts": [], "tool_version": version,
+                                        "error": f"{e.path}: cannot read: {exc.strerror or exc}"}
+        results = {**cache.get_many(set(keys) - set(unreadable)), **unreadable}
+        run = FleetRun(rows=[], logs=len(entries), cached=sum(k in results and k not in unreadable for k in keys))
         todo = {}
         for e, k in zip(entries, keys):
             if k not in results and k not in todo:
@@ -69,14 +73,14 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
         tasks, task_keys = list(todo.values()), list(todo)
         if check is not None and any(o == check for _, o in tasks):
             engines.check_options(check)
-        from tqdm import tqdm
-        bar = tqdm(total=len(entries), initial=run.cached, unit=" logs", file=sys.stderr, disable=not progress,
-                   dynamic_ncols=True)
-        starts_done = sum(len(r.get("starts", ())) for r in results.values())
-        bar.set_postfix(starts=starts_done, refresh=False)
         per_key = {}
         for k in keys:
             per_key[k] = per_key.get(k, 0) + 1
+        from tqdm import tqdm
+        bar = tqdm(total=len(entries), initial=sum(per_key[k] for k in results if k in per_key), unit=" logs",
+                   file=sys.stderr, disable=not progress, dynamic_ncols=True)
+        starts_done = sum(len(r.get("starts", ())) * per_key[k] for k, r in results.items() if k in per_key)
+        bar.set_postfix(starts=starts_done, refresh=False)
         stream = (engines.dask_results(tasks, dask_address, workers, client=client) if engine == "dask"
                   else engines.pool_results(tasks, workers, executor=executor))
         try:
