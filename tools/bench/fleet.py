@@ -17,6 +17,10 @@ figure; the machine is shared, so compare within the run):
   (run_fleet + the table), and the CLI as a user runs it (a fresh interpreter: imports,
   hashing pre-check, cache reads, the table);
 * what 100,000 starts need on N workers, from these figures.
+
+"Cores obtained" is the workers' CPU seconds per wall second: on a shared machine (and with
+Linux's sched_autogroup, where one session's processes share that session's fair share) more
+workers get no more CPU than the machine gives, so the speed-up is read beside it.
 """
 from __future__ import annotations
 
@@ -77,6 +81,7 @@ def _measure(fleet_run, label: str) -> dict:
             "starts_per_s": round(starts / fleet_run.wall_s, 2) if fleet_run.wall_s else None,
             "wall_ms_per_start": round(1e3 * fleet_run.wall_s / starts, 2) if starts else None,
             "worker_cpu_ms_per_start": round(1e3 * fleet_run.task_cpu_s / starts, 2) if starts else None,
+            "parent_cpu_ms_per_start": round(1e3 * fleet_run.parent_cpu_s / starts, 2) if starts else None,
             "cores_obtained": round(fleet_run.task_cpu_s / fleet_run.wall_s, 2) if fleet_run.wall_s else None,
             "worker_peak_rss_mb": sorted(rss.values()), "errors": fleet_run.errors}
 
@@ -160,22 +165,30 @@ def _dask_vs_pool(entries, executor, warm: Path, repeats: int) -> dict:
 
 
 def projection(r: dict, starts: int = 100_000, workers=(1, 2, 16, 64)) -> dict:
-    """What ``starts`` starts need on N workers: the measured 1-worker throughput times N times
-    the measured 2-worker efficiency (an assumption beyond 2: more cores are not measured here)."""
-    t = r.get("throughput") or {}
-    one, eff = (t.get("1") or {}).get("starts_per_s"), t.get("efficiency")
-    if not one or not eff:
+    """What ``starts`` starts need on N workers.  On N free cores the run is CPU-bound:
+    time = starts x max(worker CPU per start / N, parent CPU per start) (the parent's share is
+    serial: hashing, cache, rows); the rates measured here on 1 and 2 workers are given beside
+    (on a shared machine they hold what the OS gave the workers)."""
+    sizes, t = r.get("sizes") or [], r.get("throughput") or {}
+    if not sizes or not sizes[-1].get("worker_cpu_ms_per_start"):
         return {}
-    eta = {str(n): round(starts / (one * (1.0 if n == 1 else n * eff)) / 3600, 3) for n in workers}
-    rss = (r.get("peak_rss_mb") or {}).get("after_largest")
+    w, p = sizes[-1]["worker_cpu_ms_per_start"] / 1e3, sizes[-1]["parent_cpu_ms_per_start"] / 1e3
+    free = {str(n): round(starts * max(w / n, p) / 3600, 3) for n in workers}
+    measured = {n: round(starts / (t[n]["starts_per_s"]) / 3600, 3) for n in ("1", "2") if n in t}
     rr, per_log = r.get("rerun") or {}, (r.get("fleet") or {}).get("starts_per_log") or 1
     # a re-run: the CLI's fixed cost (interpreter, imports) + the in-process cost per log
     rerun_s = (rr["cli_rerun_s"] - rr["rerun_in_process_s"] + rr["rerun_in_process_s"] / rr["logs"]
                * starts / per_log) if rr else None
-    return {"starts": starts, "hours_on_workers": eta, "worker_rss_mb": rss,
+    return {"starts": starts, "hours_on_free_cores": free, "hours_at_measured_rate": measured,
+            "parent_limit_workers": round(w / p) if p else None,
+            "worker_rss_mb": (r.get("peak_rss_mb") or {}).get("after_largest"),
             "cache_mb": round(starts * rr.get("cache_kb_per_start", 0) / 1024, 1),
             "table_mb": round(starts * rr.get("table_kb_per_start", 0) / 1024, 1),
             "rerun_s": None if rerun_s is None else round(rerun_s, 1)}
+
+
+def _hours(h: float) -> str:
+    return f"{h:.2f} h" if h >= 1 else f"{60 * h:.1f} min"
 
 
 def table_rows(f: dict) -> list[tuple]:
@@ -194,9 +207,10 @@ def table_rows(f: dict) -> list[tuple]:
                  f"{t['1']['cores_obtained']} / {t['2']['cores_obtained']} cores, CPU per start "
                  f"{t['1']['worker_cpu_ms_per_start']} / {t['2']['worker_cpu_ms_per_start']} ms)"))
     for s in f["sizes"]:
-        rows.append(("fleet", f"{s['logs']:,} logs ({s['starts']:,} starts), 2 workers: wall / worker CPU per start",
-                     f"{s['wall_ms_per_start']} / {s['worker_cpu_ms_per_start']} ms ({s['wall_s']} s, "
-                     f"{s['cores_obtained']} cores obtained)"))
+        rows.append(("fleet", f"{s['logs']:,} logs ({s['starts']:,} starts), 2 workers: per start wall / worker CPU / "
+                              "parent CPU",
+                     f"{s['wall_ms_per_start']} / {s['worker_cpu_ms_per_start']} / {s['parent_cpu_ms_per_start']} ms "
+                     f"({s['wall_s']} s, the workers got {s['cores_obtained']} cores)"))
     p = f["peak_rss_mb"]
     rows.append(("fleet", "worker peak RSS after the smallest / largest run", f"{p['after_smallest']} / "
                                                                               f"{p['after_largest']} MB"))
@@ -206,16 +220,23 @@ def table_rows(f: dict) -> list[tuple]:
     elif d:
         rows.append(("fleet", f"Dask LocalCluster (2 processes) vs pool (2 workers), {d['run']['logs']} logs: wall",
                      f"{d['run']['wall_s']} s vs {d['pool']['wall_s']} s ({d['overhead_pct']:+} %, best of "
-                     f"{d['repeats']}, alternately); cluster start-up {d['startup_s']} s"))
+                     f"{d['repeats']}, alternately; cores got {d['run']['cores_obtained']} vs {d['pool']['cores_obtained']}); "
+                     f"CPU per start worker / parent {d['run']['worker_cpu_ms_per_start']} / "
+                     f"{d['run']['parent_cpu_ms_per_start']} vs {d['pool']['worker_cpu_ms_per_start']} / "
+                     f"{d['pool']['parent_cpu_ms_per_start']} ms; cluster start-up {d['startup_s']} s"))
     rr = f["rerun"]
     rows.append(("fleet", f"re-run, nothing changed ({rr['logs']:,} logs): CLI / in-process vs first run",
                  f"{rr['cli_rerun_s']} s of {rr['cli_first_s']} s ({rr['cli_rerun_pct']} %) / "
                  f"{rr['rerun_in_process_s']} s of {rr['first_s']} s ({rr['rerun_in_process_pct']} %)"))
     pr = f.get("projection") or {}
     if pr:
-        eta = ", ".join(f"{n} workers {h:.2f} h" if h >= 1 else f"{n} workers {60 * h:.1f} min"
-                        for n, h in pr["hours_on_workers"].items())
-        rows.append(("fleet", f"{pr['starts']:,} starts need (measured 1-worker rate x N x 2-worker efficiency)",
-                     f"{eta}; {pr['worker_rss_mb']} MB RAM a worker, cache {pr['cache_mb']} MB, table "
-                     f"{pr['table_mb']} MB; a re-run with nothing changed ~{pr['rerun_s']} s"))
+        free = ", ".join(f"{n}: {_hours(h)}" for n, h in pr["hours_on_free_cores"].items())
+        meas = ", ".join(f"{n}: {_hours(h)}" for n, h in pr["hours_at_measured_rate"].items())
+        rows.append(("fleet", f"{pr['starts']:,} starts on N free cores (worker CPU / N, the parent's serial "
+                              "share as the floor)",
+                     f"{free} (the parent's share limits it at ~{pr['parent_limit_workers']} workers); at this "
+                     f"run's measured rate on 1 / 2 workers: {meas}"))
+        rows.append(("fleet", f"{pr['starts']:,} starts: memory, files, a re-run",
+                     f"{pr['worker_rss_mb']} MB RAM a worker; cache {pr['cache_mb']} MB, table {pr['table_mb']} MB; "
+                     f"a re-run with nothing changed ~{pr['rerun_s']} s"))
     return rows

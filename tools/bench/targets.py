@@ -86,18 +86,22 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     add("plant >= 50x faster than real time", v, v is not None and v >= 50)
     # fleet (tools/bench/fleet.py); quick: a few logs, the pool's and cluster's fixed costs dominate
     v = get(r, "fleet", "throughput", "speedup")
-    add("fleet: 2 workers >= 1.8x the throughput of 1", v, v is not None and v >= 1.8, small_run_judges=False)
+    got = [get(r, "fleet", "throughput", n, "cores_obtained") for n in ("1", "2")]
+    add("fleet: 2 workers >= 1.8x the throughput of 1", v, v is not None and v >= 1.8,
+        f"the workers got {got[0]} / {got[1]} cores of the machine" if v is not None else "", small_run_judges=False)
     v = get(r, "fleet", "dask", "overhead_pct")
     add("fleet: Dask LocalCluster within 15 % of the process pool", v, v is not None and v <= 15,
         small_run_judges=False)
     v = get(r, "fleet", "rerun", "cli_rerun_pct")
     add("fleet: a re-run with nothing changed <= 5 % of the first run (CLI)", v, v is not None and v <= 5,
         small_run_judges=False)
-    per = [s["wall_ms_per_start"] for s in get(r, "fleet", "sizes") or () if s.get("wall_ms_per_start")]
+    sizes = [s for s in get(r, "fleet", "sizes") or () if s.get("worker_cpu_ms_per_start")]
+    per = [s["worker_cpu_ms_per_start"] + s["parent_cpu_ms_per_start"] for s in sizes]
     v = round(max(per) / min(per), 3) if per else None
-    add("fleet: cost per start flat over 10 / 100 / 1,000 logs (max / min wall per start <= 1.15)", v,
+    # CPU, not wall: on the shared machine the wall time holds what the other processes took
+    add("fleet: CPU per start (workers + parent) flat over 10 / 100 / 1,000 logs (max / min <= 1.15)", v,
         v is not None and v <= 1.15, small_run_judges=False)
-    v = (get(r, "fleet", "sizes") or [{}])[-1].get("worker_cpu_ms_per_start")
+    v = sizes[-1]["worker_cpu_ms_per_start"] if sizes else None
     add("fleet worker CPU per start <= 15 ms (issue 18)", v, v is not None and v <= 15)
     return out
 

@@ -31,6 +31,7 @@ class FleetRun:
     aborted: int = 0
     wall_s: float = 0.0
     task_cpu_s: float = 0.0      # sum of the workers' CPU time over the tasks run
+    parent_cpu_s: float = 0.0    # this process's CPU time (hashing, cache, rows; a LocalCluster's scheduler)
     worker_peak_rss_mb: dict = dataclasses.field(default_factory=dict)   # {pid: MB}
     version_mismatch: int = 0    # results from workers running other code (not cached)
 
@@ -50,7 +51,7 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
     check: options (the command line's) checked before any task runs that uses them, so that
     a bad --dbc/--map/--params is one UsageError, not an error row per log."""
     from tools.fleet import engines
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     version = tool_version()
     cache = ResultCache(cache_path)
     try:
@@ -113,5 +114,5 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
         run.rows = sort_rows(rows)
     finally:
         cache.close()
-    run.wall_s = time.perf_counter() - t0
+    run.wall_s, run.parent_cpu_s = time.perf_counter() - t0, time.process_time() - c0
     return run
