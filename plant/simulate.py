@@ -19,13 +19,14 @@ CAN encoding.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .integrator import Integrator
 from .model import damper_torque, reduce_to_2dof
 from .params import PlantParams
+from .wear import Wear
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 DEFAULT_STEP_S = 0.0005
@@ -159,8 +160,12 @@ class StartupScenario:
 
 def simulate(params: PlantParams, starts: int = 1, idle_s: float = 1.0, cycle_s: float = 0.01,
              step_s: float = DEFAULT_STEP_S, disturbances: Disturbances = Disturbances(),
-             initial_rest_s: float | None = None):
-    """Yield a `Sample` every `cycle_s` through `starts` engine starts (deterministic per seed)."""
+             initial_rest_s: float | None = None, wear: Wear | None = None):
+    """Yield a `Sample` every `cycle_s` through `starts` engine starts (deterministic per seed).
+
+    `wear` (plant.wear): the drivetrain of the run's j-th start (j = 1, 2, …) is
+    `wear.drivetrain(params.drivetrain, wear.first_start + j − 1)`, set as the start begins (the
+    state carries over; the engine is at rest then)."""
     n_sub = round(cycle_s / step_s)
     if n_sub < 1 or abs(n_sub * step_s - cycle_s) > 1e-9 * cycle_s:
         raise ValueError(f"cycle {cycle_s} s is not a multiple of the step {step_s} s")
@@ -193,6 +198,14 @@ def simulate(params: PlantParams, starts: int = 1, idle_s: float = 1.0, cycle_s:
                 return
             start_id += 1
             start_t0 = t
+            if wear is not None and wear.changes:
+                worn = wear.drivetrain(params.drivetrain, wear.first_start + start_id - 1)
+                if worn != dt:
+                    dt, state = worn, integ.v.copy()
+                    integ = Integrator(dt, step_s)
+                    integ.v[:] = state
+                    scenario = StartupScenario(replace(params, drivetrain=dt), idle_s)
+                    x = integ.x
             scenario.reset()
         tau = t - start_t0 if start_t0 is not None else None
         engine_torque, isg_torque, fuel = 0.0, 0.0, False

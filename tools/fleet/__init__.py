@@ -1,0 +1,1 @@
+"""Fleet analysis: many vehicles' logs analysed in parallel, and each vehicle's trend over its life."""

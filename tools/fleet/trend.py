@@ -1,0 +1,418 @@
+"""The damper's trend over each vehicle's life, from the fleet table's rows (issue 18, point 2).
+
+Pure numeric core (``analyse`` and the tests it is made of); the files in ``write_report``.
+
+Per vehicle, its rows in order (logs by name, then t_start): the start counter n is the row's
+position, so a rejected start (params_accepted false, or a failed log's row) keeps its place
+but is skipped (and counted).  For each quantity y of QUANTITIES over n:
+
+* slope: Theil–Sen (median of the pairwise slopes), σ from Sen's rank confidence interval at
+  68.27 % (half its width), both per 1000 starts.  A stepped vehicle's slope is fitted with
+  its step taken out (y − c·[n ≥ k]).
+* start-to-start noise: σ_Δ = 1.4826·MAD(Δy)/√2 over successive differences Δy (a drift
+  moves Δy's median only, a step is one outlier of Δy) and σ_r = 1.4826·MAD(r) of the residuals
+  r about the fit.  Successive starts are correlated (the ECU carries its learned model from one
+  start to the next; measured lag-1 correlation 0.1-0.2): with AR(1) noise σ_Δ = σ_r·√(1 − ρ),
+  so ρ = 1 − (σ_Δ/σ_r)² (clipped to 0…0.9), and means over many starts vary by the factor
+  κ = √((1 + ρ)/(1 − ρ)) more than for independent starts; κ multiplies Sen's σ and σ_noise =
+  κ·σ_r (the long-run σ) is what the drift threshold uses.
+* drift: Δ = median(last M) − median(first N); flagged when |Δ| > t·σ_noise·√(π/2·(1/N + 1/M))
+  (the variance of a median of Gaussian noise is π/2·σ²/N), t the two-sided Student quantile at
+  the per-test false-alarm rate with ν = 0.37·(n − 1) degrees of freedom (the MAD's efficiency).
+* step (change point, ``step_test``): the max over splits k of the t statistic of c in
+  y = a + b·x + c·[n ≥ k] (a likelihood-ratio scan), its σ robust and corrected for the
+  correlation as above, against the Student quantile with a Bonferroni bound over the splits.
+  The line term takes up a linear drift, so a drift is not a step; the step's size c is then
+  refitted robustly (medians of the detrended segments, ``step_fit``).
+
+False alarms: 4 quantities × 2 tests per vehicle share the per-vehicle rate α (Bonferroni:
+α/8 each), so a vehicle without change is flagged with probability ≤ α, a fleet of V vehicles
+has at least one false flag with probability ≤ V·α (both stated in the result).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+QUANTITIES = ("natural_frequency_hz", "resonance_frequency_hz", "keq", "damping_ratio")
+UNITS = {"natural_frequency_hz": "Hz", "resonance_frequency_hz": "Hz", "keq": "N·m/rad", "damping_ratio": ""}
+SIGMA_CONFIDENCE = 0.6827       # Sen's interval at ±1 σ
+MAD_TO_SIGMA = 1.4826           # σ = 1.4826·MAD for Gaussian noise
+MAD_EFFICIENCY = 0.37           # the MAD's asymptotic efficiency: its σ is worth 0.37·n samples
+TESTS_PER_QUANTITY = 2          # drift and step
+
+
+@dataclass(frozen=True)
+class TrendConfig:
+    """false_alarm_rate: per vehicle, all its tests together; baseline_starts/recent_starts: N
+    and M of the drift test (each at most a quarter of the vehicle's starts); min_starts: fewer
+    accepted starts are not tested; min_segment: the shortest segment of a step."""
+
+    false_alarm_rate: float = 1e-3
+    baseline_starts: int = 50
+    recent_starts: int = 50
+    min_starts: int = 12
+    min_segment: int = 4
+
+    def per_test_rate(self) -> float:
+        return self.false_alarm_rate / (len(QUANTITIES) * TESTS_PER_QUANTITY)
+
+
+def theil_sen(x, y) -> tuple[float, float, float]:
+    """(slope, σ of the slope, intercept) of y on x: Theil–Sen, σ from Sen's 68.27 % interval."""
+    from scipy.stats import theilslopes
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    res = theilslopes(y, x, alpha=SIGMA_CONFIDENCE)
+    return float(res[0]), float(res[3] - res[2]) / 2.0, float(res[1])
+
+
+def noise_sigma(y) -> float:
+    """Start-to-start noise σ from successive differences: 1.4826·MAD(Δy)/√2."""
+    d = np.diff(np.asarray(y, float))
+    if d.size < 2:
+        return math.nan
+    return float(MAD_TO_SIGMA * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+
+
+def robust_sigma(r) -> float:
+    """1.4826·MAD(r): the σ of Gaussian scatter, blind to a few outliers."""
+    r = np.asarray(r, float)
+    return float(MAD_TO_SIGMA * np.median(np.abs(r - np.median(r)))) if r.size else math.nan
+
+
+def correlation_factor(sigma_diff: float, sigma_resid: float) -> tuple[float, float]:
+    """(ρ, κ): the lag-1 correlation of AR(1) noise from σ_Δ = σ_r·√(1 − ρ), clipped to 0…0.9,
+    and κ = √((1 + ρ)/(1 − ρ)), the inflation of a mean's or slope's σ over many starts."""
+    if not (sigma_resid > 0 and math.isfinite(sigma_diff)):
+        return 0.0, 1.0
+    rho = min(0.9, max(0.0, 1.0 - (sigma_diff / sigma_resid) ** 2))
+    return rho, math.sqrt((1.0 + rho) / (1.0 - rho))
+
+
+def drift_threshold(sigma: float, n_base: int, n_recent: int, n_total: int, rate: float) -> float:
+    """t·σ·√(π/2·(1/N + 1/M)): |median(last M) − median(first N)| beyond it has probability
+    `rate` under Gaussian start-to-start noise σ without change (t: Student, ν = 0.37·(n − 1))."""
+    from scipy.stats import t as student
+    nu = max(1.0, MAD_EFFICIENCY * (n_total - 1))
+    return float(student.ppf(1.0 - rate / 2.0, nu) * sigma * math.sqrt(math.pi / 2.0 * (1.0 / n_base + 1.0 / n_recent)))
+
+
+def drift_test(y, sigma: float, n_base: int, n_recent: int, rate: float) -> dict:
+    """The change since the first N starts: Δ = median(last M) − median(first N), its threshold."""
+    y = np.asarray(y, float)
+    change = float(np.median(y[-n_recent:]) - np.median(y[:n_base]))
+    threshold = drift_threshold(sigma, n_base, n_recent, y.size, rate)
+    return {"change": change, "threshold": threshold, "baseline": float(np.median(y[:n_base])),
+            "flagged": bool(abs(change) > threshold)}
+
+
+def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
+    """Change point: for each split k (min_segment ≤ k ≤ n − min_segment) the least-squares fit
+    y = a + b·x + c·[index ≥ k] and the t statistic of c, t_k = ĉ/(κ_k·σ_k·√((AᵀA)⁻¹)_cc) with
+    σ_k = 1.4826·MAD and κ_k the correlation factor of that fit's residuals; the step is at the
+    k of max |t_k|, flagged when it passes the Student quantile at rate/(2·K) for K splits
+    (Bonferroni over the splits: a false alarm ≤ rate).  The line term takes up a drift."""
+    from scipy.stats import t as student
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    n = y.size
+    ks = np.arange(min_segment, n - min_segment + 1)
+    if ks.size == 0:
+        return {"index": 0, "at": None, "statistic": 0.0, "threshold": math.inf, "flagged": False}
+    xc = (x - x.mean()) / max(1.0, float(np.ptp(x)))
+    best = (0.0, int(ks[0]))
+    for k in ks:
+        a = np.column_stack((np.ones(n), xc, (np.arange(n) >= k).astype(float)))
+        coef, *_ = np.linalg.lstsq(a, y, rcond=None)
+        e = y - a @ coef
+        sigma = robust_sigma(e)
+        kappa = correlation_factor(noise_sigma(e), sigma)[1]
+        se = kappa * sigma * math.sqrt(np.linalg.inv(a.T @ a)[2, 2])
+        t = abs(coef[2]) / se if se > 0 else (math.inf if coef[2] else 0.0)
+        if t > best[0]:
+            best = (float(t), int(k))
+    nu = max(1.0, MAD_EFFICIENCY * (n - 3))
+    threshold = float(student.ppf(1.0 - rate / (2.0 * ks.size), nu))
+    return {"index": best[1], "at": float(x[best[1]]), "statistic": best[0], "threshold": threshold,
+            "flagged": bool(best[0] > threshold)}
+
+
+def step_fit(x, y, k: int) -> tuple[float, float, float, float]:
+    """(slope, σ, intercept, step c) of y = a + b·x + c·[index ≥ k]: c from the medians of the
+    two segments, b by Theil–Sen on y − c·[index ≥ k], twice (c again on the detrended y); σ is
+    Sen's times κ of the step-free residuals."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    after = np.arange(y.size) >= k
+    c = float(np.median(y[after]) - np.median(y[~after]))
+    for _ in range(2):
+        b, sigma, a = theil_sen(x, y - c * after)
+        detrended = y - b * x
+        c = float(np.median(detrended[after]) - np.median(detrended[~after]))
+    z = y - c * after
+    kappa = correlation_factor(noise_sigma(z), robust_sigma(z - a - b * x))[1]
+    return b, kappa * sigma, a, c
+
+
+def quantity_trend(x, y, config: TrendConfig) -> dict:
+    """Slope, noise, drift test and change-point test of one quantity y over the start index x."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    rate = config.per_test_rate()
+    n = y.size
+    slope, sigma, intercept = theil_sen(x, y)
+    resid = y - (intercept + slope * x)
+    rho, kappa = correlation_factor(noise_sigma(y), robust_sigma(resid))
+    sigma *= kappa
+    noise = kappa * robust_sigma(resid)
+    window = max(2, min(n // 4, config.baseline_starts))
+    drift = drift_test(y, noise, window, max(2, min(n // 4, config.recent_starts)), rate)
+    out = {"per_1000_starts": 1e3 * slope, "sigma": 1e3 * sigma, "intercept": intercept,
+           "noise_sigma": noise, "lag1_correlation": rho, "n": int(n), "drift": drift,
+           "step": step_test(x, y, rate, config.min_segment)}
+    if drift["baseline"]:
+        out["relative_per_1000_starts"] = 1e3 * slope / drift["baseline"]
+    return out
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def vehicle_series(rows: list[dict]) -> tuple[dict, int, int]:
+    """The vehicle's rows in start order → ({quantity: (n, y)}, starts, skipped): n is the row's
+    position (the start counter), rows with an error or params_accepted false are skipped."""
+    ordered = sorted(rows, key=lambda r: (str(r.get("source", "")),
+                                          r["t_start"] if _finite(r.get("t_start")) else math.inf))
+    ordered = [r for r in ordered if not (r.get("error") and not _finite(r.get("t_start")))]
+    series = {q: ([], []) for q in QUANTITIES}
+    skipped = 0
+    for n, r in enumerate(ordered):
+        if r.get("error") or not r.get("params_accepted"):
+            skipped += 1
+            continue
+        for q in QUANTITIES:
+            if _finite(r.get(q)):
+                series[q][0].append(n)
+                series[q][1].append(float(r[q]))
+    return {q: (np.array(a, float), np.array(b, float)) for q, (a, b) in series.items()}, len(ordered), skipped
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict:
+    """One vehicle's entry of ``analyse``."""
+    series, n_starts, skipped = vehicle_series(rows)
+    rate = config.per_test_rate()
+    out = {"flag": None, "slopes": {}, "n_starts": n_starts, "n_skipped": skipped, "reasons": [],
+           "step_at": None, "tests": {}}
+    tested = {q: s for q, s in series.items() if s[1].size >= config.min_starts}
+    if not tested:
+        out["reasons"].append(f"not tested: fewer than {config.min_starts} accepted starts")
+        return out
+    trends = {q: quantity_trend(x, y, config) for q, (x, y) in tested.items()}
+    steps = [q for q, t in trends.items() if t["step"]["flagged"]]
+    if steps:
+        q0 = max(steps, key=lambda q: trends[q]["step"]["statistic"] / trends[q]["step"]["threshold"])
+        k = trends[q0]["step"]["index"]
+        at = trends[q0]["step"]["at"]
+        out["flag"], out["step_at"] = "step", int(at)
+        for q in steps:
+            t = trends[q]
+            out["reasons"].append(f"{q}: a step at start {int(t['step']['at'])}, |t| = {t['step']['statistic']:.3g} "
+                                  f"> {t['step']['threshold']:.3g} (false-alarm rate {rate:.2g} per test)")
+        for q, (x, y) in tested.items():      # refit: one step at the common index k, then the slope
+            kq = int(np.searchsorted(x, at))
+            if config.min_segment <= kq <= y.size - config.min_segment:
+                b, sigma, a, c = step_fit(x, y, kq)
+                trends[q].update({"per_1000_starts": 1e3 * b, "sigma": 1e3 * sigma, "intercept": a,
+                                  "slope_model": "line+step"})
+                trends[q]["step"]["size"] = c
+                base = trends[q]["drift"]["baseline"]
+                if base:
+                    trends[q]["relative_per_1000_starts"] = 1e3 * b / base
+                    trends[q]["step"]["relative_size"] = c / base
+        for q in steps:
+            if "size" in trends[q]["step"]:
+                size = trends[q]["step"]["size"]
+                rel = trends[q]["step"].get("relative_size")
+                out["reasons"].append(f"{q}: step size {_fmt(size)} {UNITS[q]}"
+                                      + (f" ({100 * rel:+.1f} %)" if rel is not None else ""))
+    else:
+        drifts = [q for q, t in trends.items() if t["drift"]["flagged"]]
+        if drifts:
+            out["flag"] = "drift"
+        for q in drifts:
+            d = trends[q]["drift"]
+            rel = d["change"] / d["baseline"] if d["baseline"] else math.nan
+            out["reasons"].append(
+                f"{q}: {_fmt(d['change'])} {UNITS[q]} ({100 * rel:+.1f} %) since the first starts, beyond "
+                f"±{_fmt(d['threshold'])} (false-alarm rate {rate:.2g} per test); slope "
+                f"{_fmt(trends[q]['per_1000_starts'])} ± {_fmt(trends[q]['sigma'])} per 1000 starts")
+    out["slopes"] = {q: {k: t[k] for k in ("per_1000_starts", "sigma", "relative_per_1000_starts") if k in t}
+                     for q, t in trends.items()}
+    out["tests"] = trends
+    for q in set(QUANTITIES) - set(tested):
+        out["reasons"].append(f"{q}: not tested ({series[q][1].size} accepted values)")
+    return out
+
+
+def analyse(rows, config: TrendConfig = TrendConfig()) -> dict:
+    """{"vehicles": {id: {flag, slopes, n_starts, n_skipped, reasons, step_at, tests}},
+    "false_alarm_rate": {per_vehicle, per_test, fleet_bound}, "config", "counts"} from the
+    fleet table's rows (dicts with vehicle, source, t_start, params_accepted, error and the
+    QUANTITIES)."""
+    if not 0.0 < config.false_alarm_rate < 1.0:
+        raise ValueError("false_alarm_rate must be in (0, 1)")
+    by_vehicle: dict[str, list] = {}
+    for r in rows:
+        by_vehicle.setdefault(str(r.get("vehicle")), []).append(r)
+    vehicles = {v: vehicle_trend(by_vehicle[v], config) for v in sorted(by_vehicle)}
+    flags = [e["flag"] for e in vehicles.values()]
+    return {"vehicles": vehicles, "quantities": list(QUANTITIES),
+            "false_alarm_rate": {"per_vehicle": config.false_alarm_rate, "per_test": config.per_test_rate(),
+                                 "fleet_bound": min(1.0, len(vehicles) * config.false_alarm_rate)},
+            "config": asdict(config),
+            "counts": {"vehicles": len(vehicles), "drift": flags.count("drift"), "step": flags.count("step"),
+                       "rows": sum(e["n_starts"] for e in vehicles.values()),
+                       "skipped": sum(e["n_skipped"] for e in vehicles.values())}}
+
+
+# ---------------------------------------------------------------- the files (I/O edge)
+
+LABELS = {"natural_frequency_hz": "natural frequency (Hz)", "resonance_frequency_hz": "resonance (Hz)",
+          "keq": "Keq (N·m/rad)", "damping_ratio": "damping ratio"}
+
+
+def _json_ready(o):
+    if isinstance(o, dict):
+        return {str(k): _json_ready(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_json_ready(v) for v in o]
+    if isinstance(o, np.generic):
+        o = o.item()
+    return None if isinstance(o, float) and not math.isfinite(o) else o
+
+
+def _safe_name(vehicle: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in vehicle) or "_"
+
+
+def plot_vehicle(path, vehicle: str, rows: list[dict], entry: dict) -> None:
+    """The four quantities over the start index: accepted starts, the fit (line, or line and
+    step), the step's position; a flagged vehicle's points after the baseline in red."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    series, _, _ = vehicle_series(rows)
+    fig, axes = plt.subplots(len(QUANTITIES), 1, figsize=(8, 9), sharex=True)
+    for ax, q in zip(axes, QUANTITIES):
+        x, y = series[q]
+        t = entry["tests"].get(q)
+        ax.plot(x, y, ".", color="0.35", ms=4)
+        if t is not None and x.size:
+            b = t["per_1000_starts"] / 1e3
+            fit = t["intercept"] + b * x
+            if entry["step_at"] is not None and "size" in t["step"]:
+                fit = fit + t["step"]["size"] * (x >= entry["step_at"])
+            ax.plot(x, fit, "-", color="C0", lw=1.5,
+                    label=f"{t['per_1000_starts']:.3g} ± {t['sigma']:.2g} /1000 starts")
+            if entry["flag"] == "drift" and t["drift"]["flagged"]:
+                n_base = max(2, min(x.size // 4, 50))
+                ax.plot(x[-n_base:], y[-n_base:], ".", color="C3", ms=5, label="drifted (last starts)")
+            if entry["flag"] == "step" and t["step"]["flagged"]:
+                after = x >= entry["step_at"]
+                ax.plot(x[after], y[after], ".", color="C3", ms=5, label="after the step")
+            ax.legend(fontsize=7, loc="best")
+        if entry["step_at"] is not None:
+            ax.axvline(entry["step_at"], color="C3", ls="--", lw=1)
+        ax.set_ylabel(LABELS[q], fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("start index")
+    fig.suptitle(f"{vehicle}: {entry['flag'] or 'no change'} ({entry['n_starts']} starts, "
+                 f"{entry['n_skipped']} skipped)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def plot_fleet(path, result: dict) -> None:
+    """Every vehicle's relative slope (% per 1000 starts, ±2σ) of Keq and the natural frequency,
+    coloured by flag."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    ids = list(result["vehicles"])
+    colours = {"drift": "C1", "step": "C3", None: "C0"}
+    fig, axes = plt.subplots(1, 2, figsize=(11, max(3.0, 0.25 * len(ids) + 1.5)), sharey=True)
+    for ax, q in zip(axes, ("keq", "natural_frequency_hz")):
+        for i, v in enumerate(ids):
+            e = result["vehicles"][v]
+            s = e["slopes"].get(q)
+            base = e["tests"].get(q, {}).get("drift", {}).get("baseline")
+            if not s or not base:
+                continue
+            rel, err = 100 * s["per_1000_starts"] / base, 200 * s["sigma"] / abs(base)
+            ax.errorbar(rel, i, xerr=err, fmt="o", color=colours[e["flag"]], ms=4, capsize=2)
+        ax.axvline(0, color="0.5", lw=0.8)
+        ax.set_xlabel(f"{LABELS[q]}: % per 1000 starts (±2σ)", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].set_yticks(range(len(ids)))
+    axes[0].set_yticklabels([f"{v} ({result['vehicles'][v]['flag'] or '-'})" for v in ids], fontsize=7)
+    axes[0].invert_yaxis()
+    fig.suptitle("fleet: slope per vehicle (orange drift, red step)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def report_markdown(result: dict) -> str:
+    fa, counts = result["false_alarm_rate"], result["counts"]
+    lines = ["# Damper trend per vehicle", "",
+             f"{counts['vehicles']} vehicles, {counts['rows']} starts ({counts['skipped']} skipped: not "
+             f"accepted or failed); flagged: {counts['drift']} drift, {counts['step']} step.", "",
+             f"False-alarm rate: {fa['per_vehicle']:.2g} per vehicle ({fa['per_test']:.2g} per test, "
+             f"{len(QUANTITIES)} quantities × {TESTS_PER_QUANTITY} tests), at most {fa['fleet_bound']:.2g} "
+             f"for at least one false flag in the fleet, under the measured start-to-start noise.", "",
+             "![fleet](fleet.png)", "", "## Flagged vehicles", ""]
+    flagged = {v: e for v, e in result["vehicles"].items() if e["flag"]}
+    if not flagged:
+        lines.append("None.")
+    for v, e in flagged.items():
+        at = f" at start {e['step_at']}" if e["step_at"] is not None else ""
+        lines += [f"### {v}: {e['flag']}{at}", "", f"![{v}]({_safe_name(v)}.png)", ""]
+        lines += [f"- {r}" for r in e["reasons"]]
+        lines += ["", "| quantity | slope per 1000 starts | σ | % per 1000 starts |", "|---|---|---|---|"]
+        for q, s in e["slopes"].items():
+            rel = s.get("relative_per_1000_starts")
+            lines.append(f"| {q} | {s['per_1000_starts']:.4g} | {s['sigma']:.3g} | "
+                         f"{'' if rel is None else f'{100 * rel:+.2f}'} |")
+        lines.append("")
+    lines += ["## All vehicles", "", "| vehicle | flag | starts | skipped | Keq % per 1000 starts (σ) |",
+              "|---|---|---|---|---|"]
+    for v, e in result["vehicles"].items():
+        s, base = e["slopes"].get("keq"), e["tests"].get("keq", {}).get("drift", {}).get("baseline")
+        keq = f"{100 * s['per_1000_starts'] / base:+.2f} ({100 * s['sigma'] / abs(base):.2f})" if s and base else ""
+        lines.append(f"| {v} | {e['flag'] or ''} | {e['n_starts']} | {e['n_skipped']} | {keq} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(rows, out_dir, config: TrendConfig = TrendConfig()) -> dict:
+    """``analyse(rows)`` into out_dir: trend.json, <vehicle>.png per vehicle, fleet.png,
+    report.md.  Returns the result."""
+    from pathlib import Path
+    import json
+    rows = list(rows)
+    result = analyse(rows, config)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "trend.json").write_text(json.dumps(_json_ready(result), indent=1, allow_nan=False), encoding="utf-8")
+    by_vehicle: dict[str, list] = {}
+    for r in rows:
+        by_vehicle.setdefault(str(r.get("vehicle")), []).append(r)
+    for v, entry in result["vehicles"].items():
+        plot_vehicle(out / f"{_safe_name(v)}.png", v, by_vehicle[v], entry)
+    plot_fleet(out / "fleet.png", result)
+    (out / "report.md").write_text(report_markdown(result), encoding="utf-8")
+    return result
