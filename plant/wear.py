@@ -153,7 +153,7 @@ def parse_rate(spec: str) -> tuple[str, float]:
     per = float(m.group(3))
     rate = float(m.group(2)) / 100.0 * 1000.0 / per if per > 0 else math.inf
     if not (math.isfinite(rate) and abs(rate) <= 1e6):
-        raise ParamsError(f"--wear {spec}: the rate must be finite and over a positive number of starts")
+        raise ParamsError(f"--wear {spec}: the rate must be finite, at most 1e6 per 1000 starts, over a positive number of starts")
     return _name(m.group(1), spec, "--wear"), rate
 
 

@@ -104,6 +104,36 @@ def plan(args) -> dict:
     return vehicles
 
 
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def parallel_map(function, items: list, workers: int) -> list:
+    """[function(item)] on a pool of fresh ("spawn") processes with numpy's BLAS pinned to one
+    thread, as python -m plant and tools.analyze pin it (a forked worker would inherit the
+    caller's BLAS thread pool); workers == 1: in this process."""
+    import multiprocessing
+    if workers == 1 or len(items) <= 1:
+        return [function(item) for item in items]
+    saved = {v: os.environ.get(v) for v in BLAS_THREAD_VARS}
+    os.environ.update(dict.fromkeys(BLAS_THREAD_VARS, "1"))
+    try:
+        with concurrent.futures.ProcessPoolExecutor(
+                min(workers, len(items)), mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(function, item) for item in items]     # every worker starts now
+            for v, value in saved.items():
+                if value is None:
+                    os.environ.pop(v, None)
+                else:
+                    os.environ[v] = value
+            return [f.result() for f in futures]
+    finally:
+        for v, value in saved.items():
+            if value is None:
+                os.environ.pop(v, None)
+            else:
+                os.environ[v] = value
+
+
 def _run_plant(argv: list[str]) -> int:
     """One `python -m plant` run in this (worker) process, its JSON lines discarded."""
     from plant.__main__ import main as plant_main
@@ -146,12 +176,7 @@ def generate(args) -> dict:
                 "--seed", str(args.seed * 1_000_003 + number * 1000 + day),
                 "--speed-noise-rpm", str(args.noise), "--isg-disturbance-nm", str(args.isg_disturbance),
                 *v["plant_options"]])
-    workers = args.workers or os.cpu_count() or 1
-    if workers == 1:
-        codes = [_run_plant(job) for job in jobs]
-    else:
-        with concurrent.futures.ProcessPoolExecutor(workers) as pool:
-            codes = list(pool.map(_run_plant, jobs))
+    codes = parallel_map(_run_plant, jobs, args.workers or os.cpu_count() or 1)
     failed = [job[1] for job, rc in zip(jobs, codes) if rc != 0]
     if failed:
         raise UsageError(f"the plant failed on {len(failed)} log(s), first {failed[0]}")

@@ -9,16 +9,15 @@ but is skipped (and counted).  For each quantity y of QUANTITIES over n:
 * slope: Theil–Sen (median of the pairwise slopes), σ from Sen's rank confidence interval at
   68.27 % (half its width), both per 1000 starts.  A stepped vehicle's slope is fitted with
   its step taken out (y − c·[n ≥ k]).
-* start-to-start noise: σ_Δ = 1.4826·MAD(Δy)/√2 over successive differences Δy (a drift
-  moves Δy's median only, a step is one outlier of Δy) and σ_r = 1.4826·MAD(r) of the residuals
-  r about the fit.  Successive starts are correlated (the ECU carries its learned model from one
-  start to the next; measured lag-1 correlation 0.1-0.2): with AR(1) noise σ_Δ = σ_r·√(1 − ρ),
-  so ρ = 1 − (σ_Δ/σ_r)² (clipped to 0…0.9), and means over many starts vary by the factor
-  κ = √((1 + ρ)/(1 − ρ)) more than for independent starts; κ multiplies Sen's σ and σ_noise =
-  κ·σ_r (the long-run σ) is what the drift threshold uses.
-* drift: Δ = median(last M) − median(first N); flagged when |Δ| > t·σ_noise·√(π/2·(1/N + 1/M))
-  (the variance of a median of Gaussian noise is π/2·σ²/N), t the two-sided Student quantile at
-  the per-test false-alarm rate with ν = 0.37·(n − 1) degrees of freedom (the MAD's efficiency).
+* start-to-start noise: σ_r, the standard deviation of the residuals r about the fit, and ρ
+  their lag-1 correlation (clipped to 0…0.9): successive starts are correlated (the ECU
+  carries its learned model from one start to the next; measured ρ ≈ 0.1-0.2), and means or
+  slopes over many starts vary by κ = √((1 + ρ)/(1 − ρ)) more than for independent ones (AR(1)).
+  κ multiplies Sen's σ; σ_noise = κ·σ_r is the long-run σ the tests use.  Standard deviations,
+  not MADs: the resonance estimate is bimodal (the CWT ridge at 13.0 or 14.4 Hz), where a MAD
+  understates how much a mean over starts varies.
+* drift: Δ = mean(last M) − mean(first N); flagged when |Δ| > t·σ_noise·√(1/N + 1/M), t the
+  two-sided Student quantile (ν = n − 2) at the per-test false-alarm rate.
 * step (change point, ``step_test``): the max over splits k of the t statistic of c in
   y = a + b·x + c·[n ≥ k] (a likelihood-ratio scan), its σ robust and corrected for the
   correlation as above, against the Student quantile with a Bonferroni bound over the splits.
@@ -39,8 +38,6 @@ import numpy as np
 QUANTITIES = ("natural_frequency_hz", "resonance_frequency_hz", "keq", "damping_ratio")
 UNITS = {"natural_frequency_hz": "Hz", "resonance_frequency_hz": "Hz", "keq": "N·m/rad", "damping_ratio": ""}
 SIGMA_CONFIDENCE = 0.6827       # Sen's interval at ±1 σ
-MAD_TO_SIGMA = 1.4826           # σ = 1.4826·MAD for Gaussian noise
-MAD_EFFICIENCY = 0.37           # the MAD's asymptotic efficiency: its σ is worth 0.37·n samples
 TESTS_PER_QUANTITY = 2          # drift and step
 
 
@@ -69,50 +66,46 @@ def theil_sen(x, y) -> tuple[float, float, float]:
 
 
 def noise_sigma(y) -> float:
-    """Start-to-start noise σ from successive differences: 1.4826·MAD(Δy)/√2."""
+    """The measured start-to-start noise σ from successive differences: SD(Δy)/√2."""
     d = np.diff(np.asarray(y, float))
-    if d.size < 2:
-        return math.nan
-    return float(MAD_TO_SIGMA * np.median(np.abs(d - np.median(d))) / math.sqrt(2.0))
+    return float(np.std(d, ddof=1) / math.sqrt(2.0)) if d.size >= 2 else math.nan
 
 
-def robust_sigma(r) -> float:
-    """1.4826·MAD(r): the σ of Gaussian scatter, blind to a few outliers."""
+def correlation_factor(r) -> tuple[float, float, float]:
+    """(σ_r, ρ, κ) of residuals r: their standard deviation, lag-1 correlation (clipped to
+    0…0.9) and κ = √((1 + ρ)/(1 − ρ)), the factor by which a mean's or slope's σ over many
+    correlated (AR(1)) starts exceeds that of independent ones."""
     r = np.asarray(r, float)
-    return float(MAD_TO_SIGMA * np.median(np.abs(r - np.median(r)))) if r.size else math.nan
-
-
-def correlation_factor(sigma_diff: float, sigma_resid: float) -> tuple[float, float]:
-    """(ρ, κ): the lag-1 correlation of AR(1) noise from σ_Δ = σ_r·√(1 − ρ), clipped to 0…0.9,
-    and κ = √((1 + ρ)/(1 − ρ)), the inflation of a mean's or slope's σ over many starts."""
-    if not (sigma_resid > 0 and math.isfinite(sigma_diff)):
-        return 0.0, 1.0
-    rho = min(0.9, max(0.0, 1.0 - (sigma_diff / sigma_resid) ** 2))
-    return rho, math.sqrt((1.0 + rho) / (1.0 - rho))
+    e = r - r.mean()
+    ss = float(e @ e)
+    if r.size < 3 or ss <= 0.0:
+        return 0.0, 0.0, 1.0
+    rho = min(0.9, max(0.0, float(e[:-1] @ e[1:]) / ss))
+    return math.sqrt(ss / (r.size - 1)), rho, math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
 def drift_threshold(sigma: float, n_base: int, n_recent: int, n_total: int, rate: float) -> float:
-    """t·σ·√(π/2·(1/N + 1/M)): |median(last M) − median(first N)| beyond it has probability
-    `rate` under Gaussian start-to-start noise σ without change (t: Student, ν = 0.37·(n − 1))."""
+    """t·σ·√(1/N + 1/M): |mean(last M) − mean(first N)| beyond it has probability `rate` without
+    change, for noise of long-run σ (t: two-sided Student quantile, ν = n − 2)."""
     from scipy.stats import t as student
-    nu = max(1.0, MAD_EFFICIENCY * (n_total - 1))
-    return float(student.ppf(1.0 - rate / 2.0, nu) * sigma * math.sqrt(math.pi / 2.0 * (1.0 / n_base + 1.0 / n_recent)))
+    return float(student.ppf(1.0 - rate / 2.0, max(1, n_total - 2)) * sigma * math.sqrt(1.0 / n_base + 1.0 / n_recent))
 
 
 def drift_test(y, sigma: float, n_base: int, n_recent: int, rate: float) -> dict:
-    """The change since the first N starts: Δ = median(last M) − median(first N), its threshold."""
+    """The change since the first N starts: Δ = mean(last M) − mean(first N), and its threshold."""
     y = np.asarray(y, float)
-    change = float(np.median(y[-n_recent:]) - np.median(y[:n_base]))
+    base = float(np.mean(y[:n_base]))
+    change = float(np.mean(y[-n_recent:]) - base)
     threshold = drift_threshold(sigma, n_base, n_recent, y.size, rate)
-    return {"change": change, "threshold": threshold, "baseline": float(np.median(y[:n_base])),
-            "flagged": bool(abs(change) > threshold)}
+    return {"change": change, "threshold": threshold, "baseline": base, "n_base": int(n_base),
+            "n_recent": int(n_recent), "flagged": bool(abs(change) > threshold)}
 
 
 def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
     """Change point: for each split k (min_segment ≤ k ≤ n − min_segment) the least-squares fit
     y = a + b·x + c·[index ≥ k] and the t statistic of c, t_k = ĉ/(κ_k·σ_k·√((AᵀA)⁻¹)_cc) with
-    σ_k = 1.4826·MAD and κ_k the correlation factor of that fit's residuals; the step is at the
-    k of max |t_k|, flagged when it passes the Student quantile at rate/(2·K) for K splits
+    σ_k = √(RSS/(n − 3)) and κ_k the correlation factor of that fit's residuals; the step is at
+    the k of max |t_k|, flagged when it passes the Student quantile (ν = n − 3) at rate/(2·K) for K splits
     (Bonferroni over the splits: a false alarm ≤ rate).  The line term takes up a drift."""
     from scipy.stats import t as student
     x, y = np.asarray(x, float), np.asarray(y, float)
@@ -126,14 +119,13 @@ def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
         a = np.column_stack((np.ones(n), xc, (np.arange(n) >= k).astype(float)))
         coef, *_ = np.linalg.lstsq(a, y, rcond=None)
         e = y - a @ coef
-        sigma = robust_sigma(e)
-        kappa = correlation_factor(noise_sigma(e), sigma)[1]
+        sigma = math.sqrt(float(e @ e) / max(1, n - 3))
+        kappa = correlation_factor(e)[2]
         se = kappa * sigma * math.sqrt(np.linalg.inv(a.T @ a)[2, 2])
         t = abs(coef[2]) / se if se > 0 else (math.inf if coef[2] else 0.0)
         if t > best[0]:
             best = (float(t), int(k))
-    nu = max(1.0, MAD_EFFICIENCY * (n - 3))
-    threshold = float(student.ppf(1.0 - rate / (2.0 * ks.size), nu))
+    threshold = float(student.ppf(1.0 - rate / (2.0 * ks.size), max(1, n - 3)))
     return {"index": best[1], "at": float(x[best[1]]), "statistic": best[0], "threshold": threshold,
             "flagged": bool(best[0] > threshold)}
 
@@ -149,8 +141,7 @@ def step_fit(x, y, k: int) -> tuple[float, float, float, float]:
         b, sigma, a = theil_sen(x, y - c * after)
         detrended = y - b * x
         c = float(np.median(detrended[after]) - np.median(detrended[~after]))
-    z = y - c * after
-    kappa = correlation_factor(noise_sigma(z), robust_sigma(z - a - b * x))[1]
+    kappa = correlation_factor(y - c * after - a - b * x)[2]
     return b, kappa * sigma, a, c
 
 
@@ -160,14 +151,13 @@ def quantity_trend(x, y, config: TrendConfig) -> dict:
     rate = config.per_test_rate()
     n = y.size
     slope, sigma, intercept = theil_sen(x, y)
-    resid = y - (intercept + slope * x)
-    rho, kappa = correlation_factor(noise_sigma(y), robust_sigma(resid))
+    sigma_r, rho, kappa = correlation_factor(y - (intercept + slope * x))
     sigma *= kappa
-    noise = kappa * robust_sigma(resid)
+    noise = kappa * sigma_r
     window = max(2, min(n // 4, config.baseline_starts))
     drift = drift_test(y, noise, window, max(2, min(n // 4, config.recent_starts)), rate)
     out = {"per_1000_starts": 1e3 * slope, "sigma": 1e3 * sigma, "intercept": intercept,
-           "noise_sigma": noise, "lag1_correlation": rho, "n": int(n), "drift": drift,
+           "noise_sigma": noise, "start_to_start_sigma": noise_sigma(y), "lag1_correlation": rho, "n": int(n), "drift": drift,
            "step": step_test(x, y, rate, config.min_segment)}
     if drift["baseline"]:
         out["relative_per_1000_starts"] = 1e3 * slope / drift["baseline"]
@@ -178,11 +168,19 @@ def _finite(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def vehicle_series(rows: list[dict]) -> tuple[dict, int, int]:
-    """The vehicle's rows in start order → ({quantity: (n, y)}, starts, skipped): n is the row's
-    position (the start counter), rows with an error or params_accepted false are skipped."""
-    ordered = sorted(rows, key=lambda r: (str(r.get("source", "")),
+def _natural(text: str) -> tuple:
+    """'day10.log' after 'day9.log': digit runs compare as numbers."""
+    import re
+    return tuple(int(part) if part.isdigit() else part for part in re.split(r"(\d+)", text))
+
+
+def vehicle_series(rows: list[dict]) -> tuple[dict, int, int, int]:
+    """The vehicle's rows in start order → ({quantity: (n, y)}, starts, skipped, failed logs): n
+    is the row's position (the start counter); rows with an error or params_accepted false are
+    skipped, a failed log's row (an error and no t_start) is no start and counted apart."""
+    ordered = sorted(rows, key=lambda r: (_natural(str(r.get("source", ""))),
                                           r["t_start"] if _finite(r.get("t_start")) else math.inf))
+    failed = sum(1 for r in ordered if r.get("error") and not _finite(r.get("t_start")))
     ordered = [r for r in ordered if not (r.get("error") and not _finite(r.get("t_start")))]
     series = {q: ([], []) for q in QUANTITIES}
     skipped = 0
@@ -194,7 +192,8 @@ def vehicle_series(rows: list[dict]) -> tuple[dict, int, int]:
             if _finite(r.get(q)):
                 series[q][0].append(n)
                 series[q][1].append(float(r[q]))
-    return {q: (np.array(a, float), np.array(b, float)) for q, (a, b) in series.items()}, len(ordered), skipped
+    return ({q: (np.array(a, float), np.array(b, float)) for q, (a, b) in series.items()}, len(ordered), skipped,
+            failed)
 
 
 def _fmt(v: float) -> str:
@@ -203,9 +202,10 @@ def _fmt(v: float) -> str:
 
 def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict:
     """One vehicle's entry of ``analyse``."""
-    series, n_starts, skipped = vehicle_series(rows)
+    series, n_starts, skipped, failed = vehicle_series(rows)
     rate = config.per_test_rate()
-    out = {"flag": None, "slopes": {}, "n_starts": n_starts, "n_skipped": skipped, "reasons": [],
+    out = {"flag": None, "slopes": {}, "n_starts": n_starts, "n_skipped": skipped, "n_failed_logs": failed,
+           "reasons": [], "step_window": None,
            "step_at": None, "tests": {}}
     tested = {q: s for q, s in series.items() if s[1].size >= config.min_starts}
     if not tested:
@@ -218,9 +218,14 @@ def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict
         k = trends[q0]["step"]["index"]
         at = trends[q0]["step"]["at"]
         out["flag"], out["step_at"] = "step", int(at)
+        # the step happened after the last accepted start before it (rejected starts between:
+        # the ECU quarantines a learned value that jumps, ecu.plausibility)
+        x0 = tested[q0][0]
+        out["step_window"] = [int(x0[k - 1]) + 1 if k > 0 else 0, int(at)]
         for q in steps:
             t = trends[q]
-            out["reasons"].append(f"{q}: a step at start {int(t['step']['at'])}, |t| = {t['step']['statistic']:.3g} "
+            out["reasons"].append(f"{q}: a step at start {int(t['step']['at'])} (after start "
+                                  f"{out['step_window'][0] - 1}), |t| = {t['step']['statistic']:.3g} "
                                   f"> {t['step']['threshold']:.3g} (false-alarm rate {rate:.2g} per test)")
         for q, (x, y) in tested.items():      # refit: one step at the common index k, then the slope
             kq = int(np.searchsorted(x, at))
@@ -276,7 +281,8 @@ def analyse(rows, config: TrendConfig = TrendConfig()) -> dict:
             "config": asdict(config),
             "counts": {"vehicles": len(vehicles), "drift": flags.count("drift"), "step": flags.count("step"),
                        "rows": sum(e["n_starts"] for e in vehicles.values()),
-                       "skipped": sum(e["n_skipped"] for e in vehicles.values())}}
+                       "skipped": sum(e["n_skipped"] for e in vehicles.values()),
+                       "failed_logs": sum(e["n_failed_logs"] for e in vehicles.values())}}
 
 
 # ---------------------------------------------------------------- the files (I/O edge)
@@ -305,7 +311,7 @@ def plot_vehicle(path, vehicle: str, rows: list[dict], entry: dict) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    series, _, _ = vehicle_series(rows)
+    series = vehicle_series(rows)[0]
     fig, axes = plt.subplots(len(QUANTITIES), 1, figsize=(8, 9), sharex=True)
     for ax, q in zip(axes, QUANTITIES):
         x, y = series[q]
@@ -319,8 +325,8 @@ def plot_vehicle(path, vehicle: str, rows: list[dict], entry: dict) -> None:
             ax.plot(x, fit, "-", color="C0", lw=1.5,
                     label=f"{t['per_1000_starts']:.3g} ± {t['sigma']:.2g} /1000 starts")
             if entry["flag"] == "drift" and t["drift"]["flagged"]:
-                n_base = max(2, min(x.size // 4, 50))
-                ax.plot(x[-n_base:], y[-n_base:], ".", color="C3", ms=5, label="drifted (last starts)")
+                m = t["drift"]["n_recent"]
+                ax.plot(x[-m:], y[-m:], ".", color="C3", ms=5, label=f"last {m} starts (drifted)")
             if entry["flag"] == "step" and t["step"]["flagged"]:
                 after = x >= entry["step_at"]
                 ax.plot(x[after], y[after], ".", color="C3", ms=5, label="after the step")
