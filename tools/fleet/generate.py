@@ -159,8 +159,15 @@ def true_slopes(starts: list[dict], step_at: int | None) -> tuple[dict, dict]:
 
 def generate(args) -> dict:
     """Write the fleet and truth.json; returns the truth document."""
+    from plant.params import Drivetrain
+    from plant.wear import Wear, parse_rate, parse_step
     out = Path(args.out)
     vehicles = plan(args)
+    for v in vehicles.values():         # every vehicle's life valid before any plant runs (ParamsError)
+        opts = dict(zip(v["plant_options"][::2], v["plant_options"][1::2]))
+        rates = (parse_rate(opts["--wear"]),) if "--wear" in opts else ()
+        steps = (parse_step(opts["--step"]),) if "--step" in opts else ()
+        Wear(rates, steps).check(Drivetrain(**v["drivetrain"]), v["n_starts"])
     jobs = []
     for vid, v in vehicles.items():
         folder = out / vid
