@@ -134,3 +134,14 @@ def test_vehicle_classification_on_synthetic_rows():
     assert v["broken"]["n_failed_logs"] == 1 and result["counts"]["skipped"] == 10
     worn = v["worn"]["slopes"]["keq"]          # keq is the third quantity: −1.5·3 per start
     assert abs(worn["per_1000_starts"] - -4500.0) < 3 * worn["sigma"]
+
+
+def test_rows_as_a_table_reader_gives_them_back():
+    """NaN for no error, numpy bools and floats (Parquet through pandas), "True" strings (CSV)."""
+    rng = np.random.default_rng(9)
+    x = np.arange(60)
+    rows = _rows("worn", 1500.0 + 15.0 * rng.standard_normal(60) - 3.0 * x)
+    as_read = [{**r, "error": float("nan"), "params_accepted": np.bool_(True) if i % 2 else "True",
+                "keq": np.float64(r["keq"])} for i, r in enumerate(rows)]
+    assert trend.analyse(as_read)["vehicles"]["worn"]["slopes"] == trend.analyse(rows)["vehicles"]["worn"]["slopes"]
+    assert trend.analyse(as_read)["vehicles"]["worn"]["n_skipped"] == 0

@@ -165,7 +165,22 @@ def quantity_trend(x, y, config: TrendConfig) -> dict:
 
 
 def _finite(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_)) \
+        and math.isfinite(v)
+
+
+def _has_error(row: dict) -> bool:
+    """The row's error is a non-empty string (None, NaN from a table reader: no error)."""
+    e = row.get("error")
+    return isinstance(e, str) and bool(e.strip())
+
+
+def _accepted(row: dict) -> bool:
+    """params_accepted as a bool, also as a table reader gives it back (numpy bool, 1, "true")."""
+    a = row.get("params_accepted")
+    if isinstance(a, str):
+        return a.strip().lower() in ("true", "1")
+    return bool(a) if a is not None and not (isinstance(a, float) and math.isnan(a)) else False
 
 
 def _natural(text: str) -> tuple:
@@ -180,12 +195,12 @@ def vehicle_series(rows: list[dict]) -> tuple[dict, int, int, int]:
     skipped, a failed log's row (an error and no t_start) is no start and counted apart."""
     ordered = sorted(rows, key=lambda r: (_natural(str(r.get("source", ""))),
                                           r["t_start"] if _finite(r.get("t_start")) else math.inf))
-    failed = sum(1 for r in ordered if r.get("error") and not _finite(r.get("t_start")))
-    ordered = [r for r in ordered if not (r.get("error") and not _finite(r.get("t_start")))]
+    failed = sum(1 for r in ordered if _has_error(r) and not _finite(r.get("t_start")))
+    ordered = [r for r in ordered if not (_has_error(r) and not _finite(r.get("t_start")))]
     series = {q: ([], []) for q in QUANTITIES}
     skipped = 0
     for n, r in enumerate(ordered):
-        if r.get("error") or not r.get("params_accepted"):
+        if _has_error(r) or not _accepted(r):
             skipped += 1
             continue
         for q in QUANTITIES:
