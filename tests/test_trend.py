@@ -11,8 +11,9 @@ from tools.fleet import generate, trend
 from tools.fleet.trend import TrendConfig, drift_test, drift_threshold, step_test, theil_sen
 
 # 5 vehicles × 3 days × 12 starts (2 ageing at ~−15 % Keq per 100 starts, 1 with a −30 % step):
-# about 25 s on 2 busy cores (generation ~12 s, analysis ~12 s)
+# and a short stop (0.3 s) and rest (0.1 s): 34 s wall, ~22 s CPU on the 2 cores at load 5
 FLEET = ["--vehicles", "5", "--days", "3", "--starts-per-day", "12", "--ageing", "2", "--steps", "1", "--idle", "0.2",
+         "--rest", "0.1", "--stop", "0.3",
          "--wear-pct", "-15", "--seed", "1", "--workers", "2", "-q"]
 KIND_TO_FLAG = {"ageing": "drift", "step": "step", "none": None}
 

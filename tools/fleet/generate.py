@@ -2,7 +2,8 @@
 
     python -m tools.fleet.generate OUT_DIR [--vehicles 20] [--days 3] [--starts-per-day 20]
         [--seed 0] [--ageing K] [--steps 1] [--wear-pct -8] [--wear-per 100] [--step-pct -30]
-        [--variation-pct 3] [--noise RPM] [--isg-disturbance NM] [--idle S] [--workers N] [-q]
+        [--variation-pct 3] [--noise RPM] [--isg-disturbance NM] [--idle S] [--rest S] [--stop S]
+        [--workers N] [-q]
 
 Each vehicle's drivetrain is the nominal one with its damper stiffness (both stages) and the
 inertias J1, J2, J3, J6 each scaled by 1 + N(0, variation)  (clipped to ±3 σ; deterministic per
@@ -58,6 +59,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=1.0, metavar="RPM", help="speed noise σ, rpm (default 1)")
     p.add_argument("--isg-disturbance", type=float, default=1.0, metavar="NM", help="σ, N·m (default 1)")
     p.add_argument("--idle", type=float, default=0.3, metavar="S", help="idle per start, s (default 0.3)")
+    p.add_argument("--rest", type=float, default=None, metavar="S",
+                   help="rest between starts, s (the scenario's rest_time_s; default the plant's)")
+    p.add_argument("--stop", type=float, default=None, metavar="S",
+                   help="the stop's ramp, s (the scenario's stop_time_s; default the plant's)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.add_argument("-q", "--quiet", action="store_true")
     p.add_argument("--debug", action="store_true")
@@ -163,6 +168,9 @@ def generate(args) -> dict:
     from plant.wear import Wear, parse_rate, parse_step
     out = Path(args.out)
     vehicles = plan(args)
+    from plant.params import params_from_dict
+    params_from_dict({"scenario": {k: x for k, x in (("rest_time_s", args.rest), ("stop_time_s", args.stop))
+                                   if x is not None}}, "--rest/--stop")
     for v in vehicles.values():         # every vehicle's life valid before any plant runs (ParamsError)
         opts = dict(zip(v["plant_options"][::2], v["plant_options"][1::2]))
         rates = (parse_rate(opts["--wear"]),) if "--wear" in opts else ()
@@ -173,7 +181,8 @@ def generate(args) -> dict:
         folder = out / vid
         folder.mkdir(parents=True, exist_ok=True)
         params = folder / "plant-params.json"
-        params.write_text(json.dumps({"drivetrain": v["drivetrain"]}), encoding="utf-8")
+        scenario = {k: x for k, x in (("rest_time_s", args.rest), ("stop_time_s", args.stop)) if x is not None}
+        params.write_text(json.dumps({"drivetrain": v["drivetrain"], "scenario": scenario}), encoding="utf-8")
         number = int(vid[3:])
         for day in range(1, args.days + 1):
             jobs.append([
