@@ -146,3 +146,26 @@ def test_rows_as_a_table_reader_gives_them_back():
                 "keq": np.float64(r["keq"])} for i, r in enumerate(rows)]
     assert trend.analyse(as_read)["vehicles"]["worn"]["slopes"] == trend.analyse(rows)["vehicles"]["worn"]["slopes"]
     assert trend.analyse(as_read)["vehicles"]["worn"]["n_skipped"] == 0
+
+
+def test_step_fit_slope_is_calibrated_with_the_step_taken_out():
+    x = np.arange(60.0)
+    z, sizes = [], []
+    for seed in range(300):
+        y = 5.0 + 0.01 * x - 3.0 * (x >= 25) + np.random.default_rng(100 + seed).standard_normal(60)
+        b, sigma, a, c = trend.step_fit(x, y, 25)
+        z.append((b - 0.01) / sigma)
+        sizes.append(c)
+    assert 0.9 <= np.mean(np.abs(z) < 2.0) <= 0.99
+    assert abs(np.median(sizes) + 3.0) < 0.1
+
+
+def test_long_lives_use_block_means_and_a_strided_scan(monkeypatch):
+    monkeypatch.setattr(trend, "MAX_PAIRWISE_POINTS", 100)      # the limits as a 10,000-start life meets them
+    monkeypatch.setattr(trend, "MAX_SPLITS", 50)
+    rng = np.random.default_rng(2)
+    x = np.arange(1000.0)
+    b, sigma, _ = theil_sen(x, 0.002 * x + rng.standard_normal(1000))
+    assert abs(b - 0.002) < 3 * sigma and sigma == pytest.approx(1 / math.sqrt(1000 ** 3 / 12), rel=0.3)
+    step = step_test(x, 2.0 * (x >= 613) + rng.standard_normal(1000), 1e-3)
+    assert step["flagged"] and abs(step["index"] - 613) <= 1

@@ -39,6 +39,9 @@ QUANTITIES = ("natural_frequency_hz", "resonance_frequency_hz", "keq", "damping_
 UNITS = {"natural_frequency_hz": "Hz", "resonance_frequency_hz": "Hz", "keq": "N·m/rad", "damping_ratio": ""}
 SIGMA_CONFIDENCE = 0.6827       # Sen's interval at ±1 σ
 TESTS_PER_QUANTITY = 2          # drift and step
+MAX_PAIRWISE_POINTS = 2000      # Theil–Sen's pairs: 2 M (≈ 0.3 s); longer lives on block means
+MAX_SPLITS = 1000               # the step scan's splits: beyond, every s-th, then ±s around the best
+STEP_CHUNK = 256                # splits of the step scan per block of work (memory n × 256 floats)
 
 
 @dataclass(frozen=True)
@@ -58,9 +61,14 @@ class TrendConfig:
 
 
 def theil_sen(x, y) -> tuple[float, float, float]:
-    """(slope, σ of the slope, intercept) of y on x: Theil–Sen, σ from Sen's 68.27 % interval."""
+    """(slope, σ of the slope, intercept) of y on x: Theil–Sen, σ from Sen's 68.27 % interval.
+    Beyond MAX_PAIRWISE_POINTS points (n²/2 pairs) on the means of consecutive blocks."""
     from scipy.stats import theilslopes
     x, y = np.asarray(x, float), np.asarray(y, float)
+    if x.size > MAX_PAIRWISE_POINTS:
+        blocks = np.array_split(np.arange(x.size), MAX_PAIRWISE_POINTS)
+        x = np.array([x[b].mean() for b in blocks])
+        y = np.array([y[b].mean() for b in blocks])
     res = theilslopes(y, x, alpha=SIGMA_CONFIDENCE)
     return float(res[0]), float(res[3] - res[2]) / 2.0, float(res[1])
 
@@ -101,47 +109,76 @@ def drift_test(y, sigma: float, n_base: int, n_recent: int, rate: float) -> dict
             "n_recent": int(n_recent), "flagged": bool(abs(change) > threshold)}
 
 
+def _scan_splits(q, y_r, ks) -> tuple[float, int]:
+    """(max |t_k|, its k) over the splits ks; q: orthonormal basis of [1, x], y_r: y's residual on it."""
+    n = y_r.size
+    best_t, best_k = 0.0, int(ks[0])
+    index = np.arange(n)[:, None]
+    for chunk in np.array_split(ks, max(1, ks.size // STEP_CHUNK + 1)):
+        s_r = (index >= chunk[None, :]).astype(float)
+        s_r -= q @ (q.T @ s_r)
+        norm2 = np.einsum("ij,ij->j", s_r, s_r)
+        c = (s_r.T @ y_r) / norm2
+        e = y_r[:, None] - s_r * c
+        rss = np.einsum("ij,ij->j", e, e)
+        lag1 = np.einsum("ij,ij->j", e[:-1], e[1:])
+        rho = np.clip(np.divide(lag1, rss, out=np.zeros_like(rss), where=rss > 0), 0.0, 0.9)
+        se = np.sqrt((1.0 + rho) / (1.0 - rho)) * np.sqrt(rss / max(1, n - 3) / norm2)
+        t = np.divide(np.abs(c), se, out=np.full_like(c, np.inf), where=se > 0)
+        j = int(np.argmax(t))
+        if t[j] > best_t:
+            best_t, best_k = float(t[j]), int(chunk[j])
+    return best_t, best_k
+
+
 def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
     """Change point: for each split k (min_segment ≤ k ≤ n − min_segment) the least-squares fit
     y = a + b·x + c·[index ≥ k] and the t statistic of c, t_k = ĉ/(κ_k·σ_k·√((AᵀA)⁻¹)_cc) with
     σ_k = √(RSS/(n − 3)) and κ_k the correlation factor of that fit's residuals; the step is at
     the k of max |t_k|, flagged when it passes the Student quantile (ν = n − 3) at rate/(2·K) for K splits
-    (Bonferroni over the splits: a false alarm ≤ rate).  The line term takes up a drift."""
+    (Bonferroni over the splits: a false alarm ≤ rate).  The line term takes up a drift.  Past
+    MAX_SPLITS splits, every s-th is scanned, then ±s around the best (all of them counted)."""
     from scipy.stats import t as student
     x, y = np.asarray(x, float), np.asarray(y, float)
     n = y.size
     ks = np.arange(min_segment, n - min_segment + 1)
     if ks.size == 0:
         return {"index": 0, "at": None, "statistic": 0.0, "threshold": math.inf, "flagged": False}
-    xc = (x - x.mean()) / max(1.0, float(np.ptp(x)))
-    best = (0.0, int(ks[0]))
-    for k in ks:
-        a = np.column_stack((np.ones(n), xc, (np.arange(n) >= k).astype(float)))
-        coef, *_ = np.linalg.lstsq(a, y, rcond=None)
-        e = y - a @ coef
-        sigma = math.sqrt(float(e @ e) / max(1, n - 3))
-        kappa = correlation_factor(e)[2]
-        se = kappa * sigma * math.sqrt(np.linalg.inv(a.T @ a)[2, 2])
-        t = abs(coef[2]) / se if se > 0 else (math.inf if coef[2] else 0.0)
-        if t > best[0]:
-            best = (float(t), int(k))
-    threshold = float(student.ppf(1.0 - rate / (2.0 * ks.size), max(1, n - 3)))
-    return {"index": best[1], "at": float(x[best[1]]), "statistic": best[0], "threshold": threshold,
-            "flagged": bool(best[0] > threshold)}
+    # partial regression: with ỹ and s̃_k the residuals of y and [index ≥ k] on [1, x],
+    # ĉ_k = s̃_k·ỹ/‖s̃_k‖², var ĉ_k = σ²/‖s̃_k‖², e_k = ỹ − ĉ_k·s̃_k (splits in chunks: O(n·chunk) memory)
+    q, _ = np.linalg.qr(np.column_stack((np.ones(n), x - x.mean())))
+    y_r = y - q @ (q.T @ y)
+    stride = max(1, -(-ks.size // MAX_SPLITS))
+    coarse = ks[::stride]
+    best_t, best_k = _scan_splits(q, y_r, coarse)
+    tested = coarse.size
+    if stride > 1:                  # refine around the best coarse split at full resolution
+        fine = ks[(ks > best_k - stride) & (ks < best_k + stride)]
+        t_fine, k_fine = _scan_splits(q, y_r, fine)
+        tested += fine.size
+        if t_fine > best_t:
+            best_t, best_k = t_fine, k_fine
+    threshold = float(student.ppf(1.0 - rate / (2.0 * tested), max(1, n - 3)))
+    return {"index": best_k, "at": float(x[best_k]), "statistic": best_t, "threshold": threshold,
+            "flagged": bool(best_t > threshold)}
 
 
 def step_fit(x, y, k: int) -> tuple[float, float, float, float]:
-    """(slope, σ, intercept, step c) of y = a + b·x + c·[index ≥ k]: c from the medians of the
-    two segments, b by Theil–Sen on y − c·[index ≥ k], twice (c again on the detrended y); σ is
-    Sen's times κ of the step-free residuals."""
+    """(slope, σ, intercept, step c) of y = a + b·x + c·[index ≥ k]: b from Theil–Sen within each
+    segment (pairs across the step would carry it), the two weighted by 1/σ², σ = (Σ 1/σᵢ²)^-½
+    times κ of the residuals; c and a from the medians of the detrended segments."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     after = np.arange(y.size) >= k
-    c = float(np.median(y[after]) - np.median(y[~after]))
-    for _ in range(2):
-        b, sigma, a = theil_sen(x, y - c * after)
-        detrended = y - b * x
-        c = float(np.median(detrended[after]) - np.median(detrended[~after]))
-    kappa = correlation_factor(y - c * after - a - b * x)[2]
+    fits = [theil_sen(x[m], y[m]) for m in (~after, after) if m.sum() >= 3]
+    weights = [1.0 / f[1] ** 2 if f[1] > 0 else 0.0 for f in fits]
+    if not fits or sum(weights) == 0.0:
+        return math.nan, math.nan, math.nan, math.nan
+    b = sum(w * f[0] for w, f in zip(weights, fits)) / sum(weights)
+    sigma = 1.0 / math.sqrt(sum(weights))
+    detrended = y - b * x
+    a = float(np.median(detrended[~after]))
+    c = float(np.median(detrended[after]) - a)
+    kappa = correlation_factor(detrended - a - c * after)[2]
     return b, kappa * sigma, a, c
 
 
