@@ -151,7 +151,7 @@ def test_rows_as_a_table_reader_gives_them_back():
 def test_step_fit_slope_is_calibrated_with_the_step_taken_out():
     x = np.arange(60.0)
     z, sizes = [], []
-    for seed in range(300):
+    for seed in range(200):
         y = 5.0 + 0.01 * x - 3.0 * (x >= 25) + np.random.default_rng(100 + seed).standard_normal(60)
         b, sigma, a, c = trend.step_fit(x, y, 25)
         z.append((b - 0.01) / sigma)

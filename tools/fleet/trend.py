@@ -7,26 +7,31 @@ position, so a rejected start (params_accepted false, or a failed log's row) kee
 but is skipped (and counted).  For each quantity y of QUANTITIES over n:
 
 * slope: Theil–Sen (median of the pairwise slopes), σ from Sen's rank confidence interval at
-  68.27 % (half its width), both per 1000 starts.  A stepped vehicle's slope is fitted with
-  its step taken out (y − c·[n ≥ k]).
+  68.27 % (half its width), both per 1000 starts.  A stepped vehicle's slope is Theil–Sen
+  within each segment, the two weighted by 1/σ² (``step_fit``).
 * start-to-start noise: σ_r, the standard deviation of the residuals r about the fit, and ρ
-  their lag-1 correlation (clipped to 0…0.9): successive starts are correlated (the ECU
-  carries its learned model from one start to the next; measured ρ ≈ 0.1-0.2), and means or
-  slopes over many starts vary by κ = √((1 + ρ)/(1 − ρ)) more than for independent ones (AR(1)).
-  κ multiplies Sen's σ; σ_noise = κ·σ_r is the long-run σ the tests use.  Standard deviations,
-  not MADs: the resonance estimate is bimodal (the CWT ridge at 13.0 or 14.4 Hz), where a MAD
-  understates how much a mean over starts varies.
+  their lag-1 correlation: successive starts are correlated (the ECU carries its learned model
+  from one start to the next; fleet medians 0-0.16 on our plant), and means or slopes over many
+  starts vary by κ = √((1 + ρ)/(1 − ρ)) more than for independent ones (AR(1)).  κ multiplies
+  Sen's σ; σ_noise = κ·σ_r is the long-run σ the tests use.  ρ is bias-corrected (Kendall:
+  +(1 + 3ρ)/n), clipped to 0…0.9 and at least the fleet's median ρ of that quantity
+  (``fleet_correlation``): one vehicle's 40 starts know their ρ only to ±0.17, and an
+  underestimated ρ is a false alarm.  Standard deviations, not MADs: the resonance estimate is
+  bimodal (the CWT ridge at 13.0 or 14.4 Hz), where a MAD understates how a mean varies.
+  The measured start-to-start σ from successive differences, SD(Δy)/√2, is reported too.
 * drift: Δ = mean(last M) − mean(first N); flagged when |Δ| > t·σ_noise·√(1/N + 1/M), t the
   two-sided Student quantile (ν = n − 2) at the per-test false-alarm rate.
 * step (change point, ``step_test``): the max over splits k of the t statistic of c in
-  y = a + b·x + c·[n ≥ k] (a likelihood-ratio scan), its σ robust and corrected for the
-  correlation as above, against the Student quantile with a Bonferroni bound over the splits.
-  The line term takes up a linear drift, so a drift is not a step; the step's size c is then
-  refitted robustly (medians of the detrended segments, ``step_fit``).
+  y = a + b·x + c·[n ≥ k] (a likelihood-ratio scan), its σ corrected for the correlation as
+  above, against the Student quantile with a Bonferroni bound over the splits.  The line term
+  takes up a linear drift, so a drift is not a step; the step's size c is then refitted
+  (medians of the detrended segments, ``step_fit``).
 
 False alarms: 4 quantities × 2 tests per vehicle share the per-vehicle rate α (Bonferroni:
 α/8 each), so a vehicle without change is flagged with probability ≤ α, a fleet of V vehicles
-has at least one false flag with probability ≤ V·α (both stated in the result).
+has at least one false flag with probability ≤ V·α (both stated in the result).  Measured on
+300 simulated vehicles of AR(1) noise (ρ 0, 0.15, 0.3; 36, 60, 200 starts) at α = 0.05: 2.3-4.3 %
+of them flagged.
 """
 from __future__ import annotations
 
@@ -79,7 +84,7 @@ def noise_sigma(y) -> float:
     return float(np.std(d, ddof=1) / math.sqrt(2.0)) if d.size >= 2 else math.nan
 
 
-def correlation_factor(r) -> tuple[float, float, float]:
+def correlation_factor(r, rho_floor: float = 0.0) -> tuple[float, float, float]:
     """(σ_r, ρ, κ) of residuals r: their standard deviation, lag-1 correlation (clipped to
     0…0.9) and κ = √((1 + ρ)/(1 − ρ)), the factor by which a mean's or slope's σ over many
     correlated (AR(1)) starts exceeds that of independent ones."""
@@ -87,8 +92,9 @@ def correlation_factor(r) -> tuple[float, float, float]:
     e = r - r.mean()
     ss = float(e @ e)
     if r.size < 3 or ss <= 0.0:
-        return 0.0, 0.0, 1.0
-    rho = min(0.9, max(0.0, float(e[:-1] @ e[1:]) / ss))
+        return 0.0, rho_floor, math.sqrt((1.0 + rho_floor) / (1.0 - rho_floor))
+    r1 = float(e[:-1] @ e[1:]) / ss
+    rho = min(0.9, max(rho_floor, r1 + (1.0 + 3.0 * r1) / r.size))      # Kendall's small-sample bias
     return math.sqrt(ss / (r.size - 1)), rho, math.sqrt((1.0 + rho) / (1.0 - rho))
 
 
@@ -109,7 +115,7 @@ def drift_test(y, sigma: float, n_base: int, n_recent: int, rate: float) -> dict
             "n_recent": int(n_recent), "flagged": bool(abs(change) > threshold)}
 
 
-def _scan_splits(q, y_r, ks) -> tuple[float, int]:
+def _scan_splits(q, y_r, ks, rho_floor: float = 0.0) -> tuple[float, int]:
     """(max |t_k|, its k) over the splits ks; q: orthonormal basis of [1, x], y_r: y's residual on it."""
     n = y_r.size
     best_t, best_k = 0.0, int(ks[0])
@@ -122,7 +128,8 @@ def _scan_splits(q, y_r, ks) -> tuple[float, int]:
         e = y_r[:, None] - s_r * c
         rss = np.einsum("ij,ij->j", e, e)
         lag1 = np.einsum("ij,ij->j", e[:-1], e[1:])
-        rho = np.clip(np.divide(lag1, rss, out=np.zeros_like(rss), where=rss > 0), 0.0, 0.9)
+        r1 = np.divide(lag1, rss, out=np.zeros_like(rss), where=rss > 0)
+        rho = np.clip(r1 + (1.0 + 3.0 * r1) / n, rho_floor, 0.9)     # Kendall's small-sample bias
         se = np.sqrt((1.0 + rho) / (1.0 - rho)) * np.sqrt(rss / max(1, n - 3) / norm2)
         t = np.divide(np.abs(c), se, out=np.full_like(c, np.inf), where=se > 0)
         j = int(np.argmax(t))
@@ -131,7 +138,7 @@ def _scan_splits(q, y_r, ks) -> tuple[float, int]:
     return best_t, best_k
 
 
-def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
+def step_test(x, y, rate: float, min_segment: int = 4, rho_floor: float = 0.0) -> dict:
     """Change point: for each split k (min_segment ≤ k ≤ n − min_segment) the least-squares fit
     y = a + b·x + c·[index ≥ k] and the t statistic of c, t_k = ĉ/(κ_k·σ_k·√((AᵀA)⁻¹)_cc) with
     σ_k = √(RSS/(n − 3)) and κ_k the correlation factor of that fit's residuals; the step is at
@@ -150,11 +157,11 @@ def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
     y_r = y - q @ (q.T @ y)
     stride = max(1, -(-ks.size // MAX_SPLITS))
     coarse = ks[::stride]
-    best_t, best_k = _scan_splits(q, y_r, coarse)
+    best_t, best_k = _scan_splits(q, y_r, coarse, rho_floor)
     tested = coarse.size
     if stride > 1:                  # refine around the best coarse split at full resolution
         fine = ks[(ks > best_k - stride) & (ks < best_k + stride)]
-        t_fine, k_fine = _scan_splits(q, y_r, fine)
+        t_fine, k_fine = _scan_splits(q, y_r, fine, rho_floor)
         tested += fine.size
         if t_fine > best_t:
             best_t, best_k = t_fine, k_fine
@@ -163,7 +170,7 @@ def step_test(x, y, rate: float, min_segment: int = 4) -> dict:
             "flagged": bool(best_t > threshold)}
 
 
-def step_fit(x, y, k: int) -> tuple[float, float, float, float]:
+def step_fit(x, y, k: int, rho_floor: float = 0.0) -> tuple[float, float, float, float]:
     """(slope, σ, intercept, step c) of y = a + b·x + c·[index ≥ k]: b from Theil–Sen within each
     segment (pairs across the step would carry it), the two weighted by 1/σ², σ = (Σ 1/σᵢ²)^-½
     times κ of the residuals; c and a from the medians of the detrended segments."""
@@ -178,24 +185,24 @@ def step_fit(x, y, k: int) -> tuple[float, float, float, float]:
     detrended = y - b * x
     a = float(np.median(detrended[~after]))
     c = float(np.median(detrended[after]) - a)
-    kappa = correlation_factor(detrended - a - c * after)[2]
+    kappa = correlation_factor(detrended - a - c * after, rho_floor)[2]
     return b, kappa * sigma, a, c
 
 
-def quantity_trend(x, y, config: TrendConfig) -> dict:
+def quantity_trend(x, y, config: TrendConfig, rho_floor: float = 0.0) -> dict:
     """Slope, noise, drift test and change-point test of one quantity y over the start index x."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     rate = config.per_test_rate()
     n = y.size
     slope, sigma, intercept = theil_sen(x, y)
-    sigma_r, rho, kappa = correlation_factor(y - (intercept + slope * x))
+    sigma_r, rho, kappa = correlation_factor(y - (intercept + slope * x), rho_floor)
     sigma *= kappa
     noise = kappa * sigma_r
     window = max(2, min(n // 4, config.baseline_starts))
     drift = drift_test(y, noise, window, max(2, min(n // 4, config.recent_starts)), rate)
     out = {"per_1000_starts": 1e3 * slope, "sigma": 1e3 * sigma, "intercept": intercept,
            "noise_sigma": noise, "start_to_start_sigma": noise_sigma(y), "lag1_correlation": rho, "n": int(n), "drift": drift,
-           "step": step_test(x, y, rate, config.min_segment)}
+           "step": step_test(x, y, rate, config.min_segment, rho_floor)}
     if drift["baseline"]:
         out["relative_per_1000_starts"] = 1e3 * slope / drift["baseline"]
     return out
@@ -252,8 +259,10 @@ def _fmt(v: float) -> str:
     return f"{v:.4g}"
 
 
-def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict:
-    """One vehicle's entry of ``analyse``."""
+def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig(), rho_floor: dict | None = None) -> dict:
+    """One vehicle's entry of ``analyse``; rho_floor: {quantity: the fleet's start-to-start
+    correlation}, the least ρ its tests assume (fleet_correlation)."""
+    rho_floor = rho_floor or {}
     series, n_starts, skipped, failed = vehicle_series(rows)
     rate = config.per_test_rate()
     out = {"flag": None, "slopes": {}, "n_starts": n_starts, "n_skipped": skipped, "n_failed_logs": failed,
@@ -263,7 +272,7 @@ def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict
     if not tested:
         out["reasons"].append(f"not tested: fewer than {config.min_starts} accepted starts")
         return out
-    trends = {q: quantity_trend(x, y, config) for q, (x, y) in tested.items()}
+    trends = {q: quantity_trend(x, y, config, rho_floor.get(q, 0.0)) for q, (x, y) in tested.items()}
     steps = [q for q, t in trends.items() if t["step"]["flagged"]]
     if steps:
         q0 = max(steps, key=lambda q: trends[q]["step"]["statistic"] / trends[q]["step"]["threshold"])
@@ -282,7 +291,7 @@ def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict
         for q, (x, y) in tested.items():      # refit: one step at the common index k, then the slope
             kq = int(np.searchsorted(x, at))
             if config.min_segment <= kq <= y.size - config.min_segment:
-                b, sigma, a, c = step_fit(x, y, kq)
+                b, sigma, a, c = step_fit(x, y, kq, rho_floor.get(q, 0.0))
                 trends[q].update({"per_1000_starts": 1e3 * b, "sigma": 1e3 * sigma, "intercept": a,
                                   "slope_model": "line+step"})
                 trends[q]["step"]["size"] = c
@@ -315,6 +324,20 @@ def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig()) -> dict
     return out
 
 
+def fleet_correlation(by_vehicle: dict, config: TrendConfig) -> dict:
+    """{quantity: ρ}: the median over the vehicles (with ≥ min_starts accepted values) of the
+    bias-corrected lag-1 correlation of their residuals about their Theil–Sen line.  The
+    correlation comes from the ECU (one pipeline for all vehicles), and one vehicle's 40 starts
+    tell it only to ±0.17; the median over a fleet is robust to the few with a step."""
+    values = {q: [] for q in QUANTITIES}
+    for rows in by_vehicle.values():
+        for q, (x, y) in vehicle_series(rows)[0].items():
+            if y.size >= config.min_starts:
+                b, _, a = theil_sen(x, y)
+                values[q].append(correlation_factor(y - a - b * x)[1])
+    return {q: float(np.median(v)) if v else 0.0 for q, v in values.items()}
+
+
 def analyse(rows, config: TrendConfig = TrendConfig()) -> dict:
     """{"vehicles": {id: {flag, slopes, n_starts, n_skipped, reasons, step_at, tests}},
     "false_alarm_rate": {per_vehicle, per_test, fleet_bound}, "config", "counts"} from the
@@ -325,12 +348,13 @@ def analyse(rows, config: TrendConfig = TrendConfig()) -> dict:
     by_vehicle: dict[str, list] = {}
     for r in rows:
         by_vehicle.setdefault(str(r.get("vehicle")), []).append(r)
-    vehicles = {v: vehicle_trend(by_vehicle[v], config) for v in sorted(by_vehicle)}
+    rho = fleet_correlation(by_vehicle, config)
+    vehicles = {v: vehicle_trend(by_vehicle[v], config, rho) for v in sorted(by_vehicle)}
     flags = [e["flag"] for e in vehicles.values()]
     return {"vehicles": vehicles, "quantities": list(QUANTITIES),
             "false_alarm_rate": {"per_vehicle": config.false_alarm_rate, "per_test": config.per_test_rate(),
                                  "fleet_bound": min(1.0, len(vehicles) * config.false_alarm_rate)},
-            "config": asdict(config),
+            "config": asdict(config), "fleet_lag1_correlation": rho,
             "counts": {"vehicles": len(vehicles), "drift": flags.count("drift"), "step": flags.count("step"),
                        "rows": sum(e["n_starts"] for e in vehicles.values()),
                        "skipped": sum(e["n_skipped"] for e in vehicles.values()),
