@@ -56,11 +56,11 @@ def test_slopes_lie_within_their_sigma_of_the_truth(fleet):
     _, truth, _, result = fleet
     z = []
     for v, e in result["vehicles"].items():
-        for q in ("keq", "natural_frequency_hz"):
+        for q in ("keq", "natural_frequency_hz", "damping_ratio"):    # the resonance (CWT peak) is biased
             s = e["slopes"][q]
             z.append((s["per_1000_starts"] - truth["vehicles"][v]["slopes_per_1000_starts"][q]) / s["sigma"])
     z = np.abs(z)
-    # the target is 2σ; with 10 comparisons one beyond 2σ is what a true σ gives (P ≈ 0.32)
+    # the target is 2σ; with 15 comparisons one beyond 2σ is what a true σ gives (P ≈ 0.36)
     assert np.all(z < 3.0) and np.sum(z > 2.0) <= 2, np.round(z, 2)
 
 
