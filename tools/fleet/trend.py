@@ -313,7 +313,8 @@ def vehicle_trend(rows: list[dict], config: TrendConfig = TrendConfig(), rho_flo
             d = trends[q]["drift"]
             rel = d["change"] / d["baseline"] if d["baseline"] else math.nan
             out["reasons"].append(
-                f"{q}: {_fmt(d['change'])} {UNITS[q]} ({100 * rel:+.1f} %) since the first starts, beyond "
+                f"{q}: {_fmt(d['change'])} {UNITS[q]} ({100 * rel:+.1f} %), the last {d['n_recent']} starts' mean "
+                f"against the first {d['n_base']} starts', beyond "
                 f"±{_fmt(d['threshold'])} (false-alarm rate {rate:.2g} per test); slope "
                 f"{_fmt(trends[q]['per_1000_starts'])} ± {_fmt(trends[q]['sigma'])} per 1000 starts")
     out["slopes"] = {q: {k: t[k] for k in ("per_1000_starts", "sigma", "relative_per_1000_starts") if k in t}
