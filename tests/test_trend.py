@@ -18,20 +18,16 @@ FLEET = ["--vehicles", "5", "--days", "3", "--starts-per-day", "12", "--ageing",
 KIND_TO_FLAG = {"ageing": "drift", "step": "step", "none": None}
 
 
-def _rows_of_log(item):
-    from tools.analyze import analyze_logs
-    from tools.fleet.rows import rows_of
-    vehicle, path = item
-    return rows_of(analyze_logs([path]), vehicle, path)
-
-
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
+    """The synthetic fleet, analysed by the fleet runner itself (tools.fleet.runner on a process
+    pool of 2): the rows are the table's rows."""
+    from tools.fleet.discover import AnalysisOptions, discover
+    from tools.fleet.runner import run_fleet
     out = tmp_path_factory.mktemp("fleet")
     assert generate.main([str(out), *FLEET]) == 0
     truth = json.loads((out / "truth.json").read_text())
-    logs = [(p.parent.name, str(p)) for p in sorted(out.glob("*/day*.log"))]
-    rows = [r for rs in generate.parallel_map(_rows_of_log, logs, 2) for r in rs]
+    rows = run_fleet(discover(out, AnalysisOptions()), workers=2).rows
     return out, truth, rows, trend.analyse(rows)
 
 
