@@ -157,6 +157,9 @@ class Eskf:
             self.H[0, 4] = self.H[1, 5] = 1.0
         else:
             self.H[0, 0] = self.H[1, 1] = 1.0
+        self._measured = (4, 5) if tuning.speed_model == "mean" else (0, 1)    # the states H reads
+        self._r = sigma ** 2
+        self._eye46 = np.eye(4, 6)
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -166,11 +169,24 @@ class Eskf:
         self.model = model
         self._segments = model.segments()
         self._bounds = [s[1] for s in self._segments[:-1]]
+        # per segment (slope, offset, C_s): the chain torque T(θ) + C_s·θ̇ without re-deriving C_s
+        self._chain = [(slope, offset, segment_damping(model, slope)) for _, _, slope, offset in self._segments]
         self._cache: dict = {}
+        self._step_cache: dict = {}
+
+    @property
+    def x(self) -> np.ndarray:
+        """[ω_ICE, ω_ISG, θ_shf, f]: a view of the step's input vector [x; T_ISG; 1]."""
+        return self._v[:4]
+
+    @x.setter
+    def x(self, value) -> None:
+        self._v[:4] = value
 
     def reset(self, engine_speed: float = 0.0, isg_speed: float = 0.0, twist: float = 0.0) -> None:
-        self.x = np.zeros(4)
-        self.x[0], self.x[1], self.x[2] = engine_speed, isg_speed, twist
+        self._v = np.zeros(6)
+        self._v[5] = 1.0
+        self._v[0], self._v[1], self._v[2] = engine_speed, isg_speed, twist
         sigma_w = 20.0 / RPM_PER_RAD_S
         self.P = np.diag([sigma_w ** 2, sigma_w ** 2, 0.05 ** 2, 200.0 ** 2])
         self.x_prior = self.x_post = np.concatenate([self.x, [engine_speed, isg_speed]])
@@ -188,7 +204,7 @@ class Eskf:
     def warm(self, ts: float) -> None:
         """Precompute the matrices of every segment for interval ts (keeps scipy off the tick)."""
         for seg in range(len(self._segments)):
-            self._matrices(seg, ts)
+            self._step_matrices(seg, ts)
             self._matrices(seg, ts / SUBSTEPS)
 
     def segment(self, theta: float) -> int:
@@ -209,6 +225,24 @@ class Eskf:
             self._cache[key] = mats
         return mats
 
+    def _step_matrices(self, seg: int, ts: float):
+        """One whole step's Φ, Γ, Q in the form the step uses (cached): M = D·[Φ₄ | Γ] (6×6, on
+        [x; T_ISG; 1]), D·Φ₄ (6×4) and D·Q·D, where Φ₄ = Φ[:, :4] (the interval integrals ξ
+        restart at 0 each step, so Φ's last two columns never act) and D = diag(1, 1, 1, 1,
+        1/ts, 1/ts) turns the integrals into mean speeds."""
+        key = (seg, round(ts, 9))
+        mats = self._step_cache.get(key)
+        if mats is None:
+            if len(self._step_cache) > 256:
+                self._step_cache.clear()
+            phi, gam, q = self._matrices(seg, ts)
+            d = np.ones(6)
+            d[4:] = 1.0 / ts
+            m = np.hstack([phi[:, :4], gam]) * d[:, None]
+            mats = (m, np.ascontiguousarray(m[:, :4]), q * np.outer(d, d))
+            self._step_cache[key] = mats
+        return mats
+
     def _predict(self, ts: float, u: np.ndarray, n_sub: int):
         s = np.zeros(6)
         s[:4] = self.x
@@ -225,50 +259,70 @@ class Eskf:
         """Advance over ts without a measurement (a lost sample): x and P only."""
         u = np.array((isg_torque, 1.0))
         s, p = self._predict(ts, u, SUBSTEPS)
-        self.x = s[:4].copy()
+        self.x = s[:4]
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
 
     def step(self, ts: float, isg_torque: float, engine_speed: float, isg_speed: float) -> None:
         """Predict over ts with the interval's mean ISG torque, then update with the speeds; a
-        NaN speed (its frame lost) is left out of the update."""
-        u = np.array((isg_torque, 1.0))
-        seg0 = self.segment(self.x[2])
-        s, p = self._predict(ts, u, 1)
+        NaN speed (its frame lost) is left out of the update.
+
+        Within one chain segment (the usual case) the prediction is s = M·[x; T_ISG; 1] and
+        p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
+        (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
+        v = self._v
+        seg0 = self.segment(v[2])
+        m, phi4, q = self._step_matrices(seg0, ts)
+        v[4] = isg_torque
+        s = m @ v
         if self.segment(s[2]) != seg0:
-            s, p = self._predict(ts, u, SUBSTEPS)
-        s[4:] /= ts                                   # interval integrals → mean speeds
-        p[4:, :] /= ts
-        p[:, 4:] /= ts
+            s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
+            s[4:] /= ts                               # interval integrals → mean speeds
+            p[4:, :] /= ts
+            p[:, 4:] /= ts
+        else:
+            p = phi4 @ self.P @ phi4.T + q
         self.x_prior = s
-        z = np.array((engine_speed, isg_speed))
-        seen = np.isfinite(z)
-        if seen.all():
-            hm, r = self.H, self.R
-            self.y = z - hm @ s
-            sm = hm @ p @ hm.T + r
-            a, b, c, d = sm[0, 0], sm[0, 1], sm[1, 0], sm[1, 1]
-            s_inv = np.array(((d, -b), (-c, a))) / (a * d - b * c)   # closed-form 2×2 inverse (half
-            # the step's time went to np.linalg.solve)
-        elif seen.any():            # one speed lost: update with the other (scalar innovation)
+        if engine_speed == engine_speed and isg_speed == isg_speed:     # both measured (not NaN)
+            ia, ib = self._measured
+            r = self._r
+            y0, y1 = engine_speed - s[ia], isg_speed - s[ib]
+            a, b, d = p[ia, ia] + r, p[ia, ib], p[ib, ib] + r
+            det = a * d - b * b
+            s_inv = np.array(((d / det, -b / det), (-b / det, a / det)))   # closed-form 2×2 S⁻¹
+            k = p[:, (ia, ib)] @ s_inv                  # K = P Hᵀ S⁻¹
+            self.y = np.array((y0, y1))
+            self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
+            s += k @ self.y
+            # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept
+            k4 = k[:4]
+            ikh = self._eye46 - k4 @ self.H
+            p4 = ikh @ p @ ikh.T + r * (k4 @ k4.T)
+            self.x_post = s
+            v[:4] = s[:4]
+            self.P = 0.5 * (p4 + p4.T)
+        else:
+            z = np.array((engine_speed, isg_speed))
+            seen = np.isfinite(z)
+            if not seen.any():      # nothing measured: the prediction stands
+                self.x_post = s
+                v[:4] = s[:4]
+                self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
+                self._isg_history = []
+                return
+            # one speed lost: update with the other (scalar innovation)
             hm, r = self.H[seen], self.R[np.ix_(seen, seen)]
             self.y = z[seen] - hm @ s
             s_inv = 1.0 / (hm @ p @ hm.T + r)
-        else:                       # nothing measured: the prediction stands
+            k = p @ hm.T @ s_inv                        # K = P Hᵀ S⁻¹
+            self.nis = float(self.y @ s_inv @ self.y)
+            s = s + k @ self.y
+            ikh = np.eye(6) - k @ hm
+            p = ikh @ p @ ikh.T + k @ r @ k.T           # Joseph form
             self.x_post = s
-            self.x = s[:4].copy()
+            v[:4] = s[:4]
             self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
-            self._isg_history = []
-            return
-        k = p @ hm.T @ s_inv                            # K = P Hᵀ S⁻¹
-        self.nis = float(self.y @ s_inv @ self.y)
-        s = s + k @ self.y
-        ikh = np.eye(6) - k @ hm
-        p = ikh @ p @ ikh.T + k @ r @ k.T               # Joseph form
-        self.x_post = s
-        self.x = s[:4].copy()
-        self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         self._limit_twist()
-        if seen[1] and math.isfinite(isg_torque):
+        if isg_speed == isg_speed and math.isfinite(isg_torque):
             self._check_lash(ts, isg_torque, isg_speed)
         else:
             self._isg_history = []
@@ -365,24 +419,25 @@ class Eskf:
         return self.saturated == 0
 
     def shaft_torque(self, theta: float) -> float:
-        _, _, slope, offset = self._segments[self.segment(theta)]
+        slope, offset, _ = self._chain[self.segment(theta)]
         return slope * theta + offset
 
     @property
     def damper_torque(self) -> float:
         """T̂_shf = T(θ̂) + C·(ω̂_ICE − ω̂_ISG/i), N·m (eq. 13 with the damper's damping, see `damped`)."""
-        theta = self.x[2]
-        torque = self.shaft_torque(theta)
-        c = segment_damping(self.model, self._segments[self.segment(theta)][2])
+        v = self._v
+        theta = v[2]
+        slope, offset, c = self._chain[self.segment(theta)]
+        torque = slope * theta + offset
         if c:
-            torque += c * (self.x[0] - self.x[1] / self.model.gear_ratio)
+            torque += c * (v[0] - v[1] / self.model.gear_ratio)
         return float(torque)
 
     @property
     def spring_torque(self) -> float:
         """T(θ̂), N·m: the elastic part of the damper torque (what the resonance search uses: the
         viscous part C·θ̇ carries the speed sensors' noise, differentiated)."""
-        return float(self.shaft_torque(self.x[2]))
+        return float(self.shaft_torque(self._v[2]))
 
     @property
     def disturbance(self) -> float:
