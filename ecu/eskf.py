@@ -158,6 +158,7 @@ class Eskf:
         else:
             self.H[0, 0] = self.H[1, 1] = 1.0
         self._measured = (4, 5) if tuning.speed_model == "mean" else (0, 1)    # the states H reads
+        self._hsl = slice(self._measured[0], self._measured[1] + 1)
         self._r = sigma ** 2
         self._eye46 = np.eye(4, 6)
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
@@ -289,13 +290,14 @@ class Eskf:
             a, b, d = p[ia, ia] + r, p[ia, ib], p[ib, ib] + r
             det = a * d - b * b
             s_inv = np.array(((d / det, -b / det), (-b / det, a / det)))   # closed-form 2×2 S⁻¹
-            k = p[:, (ia, ib)] @ s_inv                  # K = P Hᵀ S⁻¹
+            k = p[:, self._hsl] @ s_inv                 # K = P Hᵀ S⁻¹
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
             s += k @ self.y
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept
             k4 = k[:4]
-            ikh = self._eye46 - k4 @ self.H
+            ikh = self._eye46.copy()                    # I − K H: H reads the two states of _hsl
+            ikh[:, self._hsl] -= k4
             p4 = ikh @ p @ ikh.T + r * (k4 @ k4.T)
             self.x_post = s
             v[:4] = s[:4]

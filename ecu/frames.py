@@ -58,6 +58,38 @@ MIN_PAIRS = 10
 RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
 
 
+def signal_reader(message):
+    """A decoder of one message's payload: ``read(data) -> {signal: value}``, the values of
+    ``db.decode_message(frame_id, data, decode_choices=False)`` (each signal's own cantools
+    conversion applied to its raw value, so the numbers and their types are cantools'), read
+    from one little-endian integer: raw = (payload >> start) & (2^len − 1), two's complement for
+    signed signals.  None where cantools' path is needed: a multiplexed or container message, a
+    big-endian or IEEE float signal (the caller then decodes with cantools)."""
+    if message.is_multiplexed() or getattr(message, "is_container", False):
+        return None
+    fields = []
+    for s in message.signals:
+        if s.byte_order != "little_endian" or s.conversion.is_float or s.start + s.length > 8 * message.length:
+            return None
+        fields.append((s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
+                       1 << s.length, s.conversion.raw_to_scaled))
+    length = message.length
+
+    def read(data: bytes) -> dict | None:
+        if len(data) != length:
+            return None
+        payload = int.from_bytes(data, "little")
+        values = {}
+        for name, start, mask, sign, span, scaled in fields:
+            raw = (payload >> start) & mask
+            if raw & sign:
+                raw -= span
+            values[name] = scaled(raw, False)
+        return values
+
+    return read
+
+
 @dataclass
 class _Stream:
     name: str
@@ -73,6 +105,7 @@ class _Stream:
     rate: RateMonitor = None
     grid_t: float | None = None        # a time on the sender's cycle grid (smoothed over accepted frames)
     crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
+    read: object = None                # signal_reader of its message (None: cantools decodes)
 
     def reset(self):
         self.counter.reset()
@@ -106,10 +139,12 @@ class InputDecoder:
             msg = self.db.get_message_by_name(name)
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
             self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
-                                                 conflict=ConflictMonitor(), rate=RateMonitor())
+                                                 conflict=ConflictMonitor(), rate=RateMonitor(),
+                                                 read=signal_reader(msg))
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
-        self._ignored_ids = {m.frame_id for m in self.db.messages} - set(self.streams)
+        # the contract's other IDs (outputs, PlantTruth): counted as ignored, not rejected
+        self.ignored_ids = frozenset({m.frame_id for m in self.db.messages} - set(self.streams))
         self.rejected = Counter()
         self.counts = Counter()
         self.lost_frames = 0
@@ -141,7 +176,7 @@ class InputDecoder:
             return False
         stream = self.streams.get(msg.arbitration_id) if not msg.is_extended_id else None
         if stream is None:
-            if not msg.is_extended_id and msg.arbitration_id in self._ignored_ids:
+            if not msg.is_extended_id and msg.arbitration_id in self.ignored_ids:
                 self.counts["ignored"] += 1
             else:
                 self._reject("unknown_id")
@@ -199,9 +234,8 @@ class InputDecoder:
             step = 1 + stream.counter.last_lost
         elif status is e2e.E2EStatus.OK:
             step = 1
-        try:
-            values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
-        except Exception:
+        values = self._decode(stream, data)
+        if values is None:
             stream.counter.last_counter = previous
             self._reject("decode")
             return False
@@ -215,6 +249,18 @@ class InputDecoder:
             stream.conflict.note(False)
         stream.last_data = data
         return self._commit(stream, t, values, step, now)
+
+    def _decode(self, stream: _Stream, data: bytes) -> dict | None:
+        """The frame's signal values (cantools' decode_message, decode_choices=False); None when
+        it does not decode."""
+        if stream.read is not None:
+            values = stream.read(data)
+            if values is not None:
+                return values
+        try:
+            return self.db.decode_message(stream.frame_id, data, decode_choices=False)
+        except Exception:
+            return None
 
     def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
         """An accepted frame into its stream's sequence and the pending slots."""
@@ -314,9 +360,8 @@ class InputDecoder:
             # late or lost, the slot is left empty (a lost frame) rather than filled with the flood's
             self.rejected["flood"] += 1
             return
-        try:
-            values = self.db.decode_message(stream.frame_id, data, decode_choices=False)
-        except Exception:
+        values = self._decode(stream, data)
+        if values is None:
             self._reject("flood")
             return
         for name, value in values.items():

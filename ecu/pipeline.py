@@ -366,6 +366,16 @@ class EcuPipeline:
         return self.detector.in_progress
 
     @property
+    def oldest_kept_t(self) -> float | None:
+        """Time (s) of the oldest sample that a report still to come can hold in its window: the
+        start awaiting analysis, the one in progress, else the pre-trigger history; None before
+        any sample.  What a streamed replay must still keep of the log (tools.replay)."""
+        for rows in (self._finished[0] if self._finished is not None else None, self._window, self._history):
+            if rows:
+                return rows[0][0]
+        return None
+
+    @property
     def estimating(self) -> bool:
         """The ESKF runs on current data (False until the first sample and after a timeout)."""
         return self._initialised

@@ -71,8 +71,11 @@ class ClampingEncoder(ProtectedEncoder):
 class EcuService:
     def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
                  max_starts: int | None = None, tick_s: float = 0.02, emit=None,
-                 send_offset_s: float = SEND_OFFSET_S, verifier=None):
+                 send_offset_s: float = SEND_OFFSET_S, verifier=None, cyclic_output: bool = True):
         self.bus = bus
+        # False: no EcuTorqueEstimate/EcuStatus (a replay of a log, where nobody reads them: their
+        # encoding was a fifth of tools.analyze's time); the estimator and the results are the same
+        self.cyclic_output = cyclic_output
         self.db = db if db is not None else dbc.load()
         self.pipeline = pipeline
         self.decoder = InputDecoder(self.db, verifier=verifier)     # verifier: SecOC (--auth)
@@ -231,6 +234,8 @@ class EcuService:
 
     def _send_cyclic(self) -> None:
         """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
+        if not self.cyclic_output:
+            return
         # blind (--identify) before the first start identified a model: the ESKF runs on a placeholder
         valid = 0 if self.timed_out or self.distrusted or not self.pipeline.estimating or \
             self.pipeline.model_source == "blind" else 1

@@ -213,10 +213,13 @@ class LogAnalysis:
 
 def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=None,
                  identify=None, learn=True,
-                 vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3, progress=None, stdin=None) -> LogAnalysis:
+                 vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3, progress=None, stdin=None,
+                 keep_windows=True) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
     ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
-    with the number of frames of each chunk read."""
+    with the number of frames of each chunk read; keep_windows=False: the starts' reports keep
+    no window and no true torque (what the table and the JSON need: the memory of a long log
+    then stays flat)."""
     from tools.logio.base import FrameCounts
     from tools.logio.readers import LogSource, expand_sources
     db = load_db(dbc)
@@ -231,7 +234,7 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
         identify = params is None and dbc is not None and not contract
     analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms,
                                                            bool(identify), gear_ratio_tolerance),
-                        tick_ms / 1000.0, dict(sampling or {}), estimate_timing)
+                        tick_ms / 1000.0, dict(sampling or {}), estimate_timing, keep_windows=keep_windows)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
         source = LogSource([src], stdin=stdin)
@@ -284,7 +287,8 @@ def run(args) -> int:
                               sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
                               estimate_timing=args.estimate_timing, identify=args.identify or None,
                               learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms,
-                              gear_ratio_tolerance=args.gear_ratio_tolerance, progress=bar.update)
+                              gear_ratio_tolerance=args.gear_ratio_tolerance, progress=bar.update,
+                              keep_windows=bool(args.plot))
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     result.check_input()

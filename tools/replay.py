@@ -9,7 +9,6 @@ into its API results, its table and its JSON.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 from collections import Counter
 
@@ -37,6 +36,8 @@ MAX_TIMING_S = 2e-3
 DEFAULT_SAMPLING = {"engine_speed": "mean", "motor_speed": "mean", "motor_torque": "point"}
 
 
+TRUTH_KEEP_S = 1.0      # s: truth frames kept before the oldest sample a report may still need
+PERIOD_FRAMES = 4096    # timestamps of the torque's message that measure its period (the cycle warning)
 SAME_INSTANT_S = 1e-4    # two messages' sample grids this close (and of one period) are one sampling
 
 
@@ -82,23 +83,46 @@ def _run_length(lost: np.ndarray) -> np.ndarray:
     return count - np.maximum.accumulate(np.where(~lost, count, 0))
 
 
-def _messages(chunk):
-    import can
-    from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
+class LogFrame:
+    """One frame of a log, with the attributes of a can.Message that ecu.frames.InputDecoder
+    reads (a can.Message costs 4x as much to make, and a log holds millions)."""
+
+    __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_error_frame", "is_remote_frame", "is_fd",
+                 "dlc", "data")
+
+    def __init__(self, timestamp, arbitration_id, is_extended_id, kind, dlc, data):
+        from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
+        self.timestamp, self.arbitration_id, self.is_extended_id = timestamp, arbitration_id, is_extended_id
+        self.is_error_frame, self.is_remote_frame, self.is_fd = kind == KIND_ERROR, kind == KIND_REMOTE, kind == KIND_FD
+        self.dlc, self.data = dlc, data
+
+
+def _frames(chunk, ignored_ids=frozenset()):
+    """(timestamp, frame) for each row of the chunk with a finite timestamp, in log order; frame is
+    None for a classic data frame on a standard ID in `ignored_ids` (counted, never decoded)."""
+    from tools.logio.base import KIND_DATA
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
+    data = chunk.data
     for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
-        if math.isfinite(ts[i]):
-            yield can.Message(timestamp=ts[i], arbitration_id=ids[i], is_extended_id=ext[i],
-                              is_error_frame=kind == KIND_ERROR, is_remote_frame=kind == KIND_REMOTE,
-                              is_fd=kind == KIND_FD, dlc=dlc, data=chunk.payload(i), check=False)
+        t = ts[i]
+        if not math.isfinite(t):
+            continue
+        if kind == KIND_DATA and not ext[i] and ids[i] in ignored_ids:
+            yield t, None
+        else:
+            payload = data[i, :dlc].tobytes() if kind == KIND_DATA and i not in chunk.long_payloads else chunk.payload(i)
+            yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload)
 
 
 class Analyzer:
     """Runs the ECU pipeline over the frames of one source after the other."""
 
     def __init__(self, db, roles: dict, contract: bool, pipeline: Recorder, tick_s: float = 0.02,
-                 sampling: dict | None = None, estimate_timing: bool | None = None):
+                 sampling: dict | None = None, estimate_timing: bool | None = None, keep_windows: bool = True):
         self.db, self.roles, self.contract, self.pipe, self.tick_s = db, roles, contract, pipeline, tick_s
+        # False: a start's report keeps no window (nor its aligned truth): the table and the JSON
+        # need neither, and a long log's memory then does not grow with its starts
+        self.keep_windows = keep_windows
         self.extract = Extract(db, roles, strict=contract)
         self.starts, self.aborted, self.faults, self.warnings = [], [], [], []
         self.frames, self.ever_rx = Counter(), set()     # ever_rx: input messages the ECU accepted
@@ -106,29 +130,71 @@ class Analyzer:
         self.estimate_timing = estimate_timing
 
     def run(self, source: str, chunks, progress=lambda n: None) -> None:
-        self.source, first = source, len(self.pipe.reports)
+        self.source = source
+        truth = self.roles.get("damper_torque_true")
+        self._truth = (np.empty(0), np.empty(0))         # the truth frames a report may still need
         if self.contract:
+            self._period_ts = []
             self._service(chunks, progress)
+            self._keep_frames()
+            period = _period(np.concatenate(self._period_ts)) if self._period_ts else None
+            if period and abs(period / self.service.decoder.nominal_cycle_s - 1) > 0.25:
+                self.warnings.append(f"{source}: the input frames come every {1e3 * period:g} ms, the DBC's cycle "
+                                     f"time is {1e3 * self.service.decoder.nominal_cycle_s:g} ms: the ECU measured "
+                                     f"the cycle and used {1e3 * self.service.decoder.cycle_s:g} ms")
         else:
             for chunk in chunks:
                 self.extract.feed(chunk)
                 progress(len(chunk))
-        cols = {name: self.extract.take(name) for name in self.extract.msgs}
-        if not self.contract:
+            cols = {name: self.extract.take(name) for name in self.extract.msgs}
             self._mapped(cols)
-        elif (period := _period(cols[self.roles["motor_torque"].message.name][0])) and \
-                abs(period / self.service.decoder.nominal_cycle_s - 1) > 0.25:
-            self.warnings.append(f"{source}: the input frames come every {1e3 * period:g} ms, the DBC's cycle "
-                                 f"time is {1e3 * self.service.decoder.nominal_cycle_s:g} ms: the ECU measured "
-                                 f"the cycle and used {1e3 * self.service.decoder.cycle_s:g} ms")
+            if truth:
+                self._truth = (cols[truth.message.name][0], cols[truth.message.name][1][truth.name])
         self._aborted(self.pipe.abort(self.pipe.last_t or 0.0, "the log ended during the start"))
+        self._collect(final=True)
+
+    def _keep_frames(self) -> None:
+        """Our DBC, streamed: of the frames Extract decoded, keep only the truth frames that a
+        report still to come may need (from TRUTH_KEEP_S before the pipeline's oldest kept
+        sample on) and the first PERIOD_FRAMES timestamps of the torque's message (the cycle
+        warning); so the memory does not grow with the log."""
         truth = self.roles.get("damper_torque_true")
-        ts, vals = cols[truth.message.name] if truth else (None, {})
-        for report in itertools.islice(self.pipe.reports, first, None):
+        torque = self.roles["motor_torque"].message.name
+        for name in self.extract.msgs:
+            ts, vals = self.extract.take(name)
+            if name == torque and sum(map(len, self._period_ts)) < PERIOD_FRAMES:
+                self._period_ts.append(ts[:PERIOD_FRAMES])
+            if truth and name == truth.message.name and ts.size:
+                old_ts, old_v = self._truth
+                both_ts, both_v = np.concatenate([old_ts, ts]), np.concatenate([old_v, vals[truth.name]])
+                order = np.argsort(both_ts, kind="stable")      # as one stable sort of the whole log
+                self._truth = both_ts[order], both_v[order]
+        self._collect(final=False)
+        oldest = [r.window.t[0] for r in self.pipe.reports] + [self.pipe.oldest_kept_t]
+        oldest = [t for t in oldest if t is not None]
+        if oldest and self._truth[0].size:
+            keep = self._truth[0] >= min(oldest) - TRUTH_KEEP_S
+            if not keep.all():
+                self._truth = self._truth[0][keep], self._truth[1][keep]
+
+    def _collect(self, final: bool) -> None:
+        """The pipeline's new reports into `starts`, each with its truth (when the log has it);
+        not final: only those whose window ended TRUTH_KEEP_S before the last truth frame read
+        (a frame stamped inside the window may come a little later in the log)."""
+        truth = self.roles.get("damper_torque_true")
+        ts, vals = self._truth
+        reports = self.pipe.reports
+        while reports:
+            report = reports[0]
+            if not final and truth and not (ts.size and ts[-1] > report.t_end + TRUTH_KEEP_S):
+                break
+            reports.popleft()
             window = report.window
-            true = aligned_truth(window, ts, vals[truth.name]) if truth else None
+            true = aligned_truth(window, ts, vals) if truth else None
             t = truth_of(window, true, self.pipe.analysis_config) if truth else None
-            self.starts.append((report, source, t, true))
+            if not self.keep_windows:
+                report, true = dataclasses.replace(report, window=None), None
+            self.starts.append((report, self.source, t, true))
 
     def _emit(self, event: dict) -> None:
         if event["event"] in ("start_aborted", "fault"):
@@ -143,23 +209,37 @@ class Analyzer:
     def _service(self, chunks, progress) -> None:
         from ecu.service import EcuService
         bus = ReplayBus(record=False)        # recv() hands out the frames of the tick
-        svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit)
-        t0, k, idle = None, 0, 0
-        tick = lambda k: t0 + (k + 0.5) * self.tick_s      # drains the frames stamped up to it
+        # the cyclic frames are not encoded (nobody reads them here); frames on the contract's
+        # other IDs (PlantTruth, the ECU's outputs) are counted as the decoder would, unread
+        svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit,
+                                        cyclic_output=False)
+        ignored, counts = frozenset(svc.decoder.ignored_ids), svc.decoder.counts
+        t0, k, idle, busy = None, 0, 0, False
+        tick_s = self.tick_s
+        next_tick = None                     # t0 + (k + 0.5)·tick: drains the frames stamped up to it
         for chunk in chunks:
             self.extract.feed(chunk)
-            for msg in _messages(chunk):
-                t0 = msg.timestamp if t0 is None else t0
-                while msg.timestamp > tick(k):
-                    idle = 0 if bus else idle + 1
-                    svc.tick(tick(k))
+            for t, msg in _frames(chunk, ignored):
+                if t0 is None:
+                    t0, next_tick = t, t + 0.5 * tick_s
+                while t > next_tick:
+                    idle = 0 if busy else idle + 1
+                    svc.tick(next_tick)
+                    busy = False
                     k += 1
                     if idle >= 4:                # a quiet bus: the timeout state has settled
-                        k = max(k, math.floor((msg.timestamp - t0) / self.tick_s - 0.5))
-                bus.append(msg)
+                        k = max(k, math.floor((t - t0) / tick_s - 0.5))
+                    next_tick = t0 + (k + 0.5) * tick_s
+                busy = True
+                if msg is None:
+                    counts["read"] += 1
+                    counts["ignored"] += 1
+                else:
+                    bus.append(msg)
             progress(len(chunk))
+            self._keep_frames()
         if t0 is not None:
-            svc.tick(tick(k))
+            svc.tick(next_tick)
         self.ever_rx |= {name for name, t in svc.decoder.last_rx.items() if t is not None}
         summary = svc.decoder.summary()
         self.frames.update({f"rejected:{r}": n for r, n in summary.pop("rejected").items()})
