@@ -1,0 +1,67 @@
+"""The batch path of tools.analyze (no cyclic frames, frames on ignored IDs counted unread, the
+streamed truth) gives the live ECU's reports exactly; the input frames' fast decoder is cantools."""
+import contextlib
+import os
+import random
+
+import pytest
+
+import dbc
+from ecu.frames import signal_reader
+from ecu.pipeline import EcuPipeline
+from ecu.service import EcuService
+from plant.__main__ import main as plant_main
+from tools.analyze import analyze_logs
+from tools.logio.readers import iter_can_messages
+from tools.rig.replay_bus import ReplayBus, drive
+
+
+def test_signal_reader_decodes_as_cantools():
+    db, rng = dbc.load(), random.Random(7)
+    for msg in db.messages:
+        read = signal_reader(msg)
+        assert read is not None, msg.name           # our contract: little-endian integer signals
+        for _ in range(2000):
+            data = bytes(rng.getrandbits(8) for _ in range(msg.length))
+            want = db.decode_message(msg.frame_id, data, decode_choices=False)
+            got = read(data)
+            assert got == want and [type(got[k]) for k in want] == [type(v) for v in want.values()]
+        assert read(bytes(msg.length - 1)) is None     # a short payload: cantools' error path
+
+
+def _live_reports(frames, tick_s=0.02):
+    """EcuService on the in-process bus, frame objects of python-can, cyclic frames encoded and
+    sent, ticking every tick_s of the log's clock with another phase than tools.analyze."""
+    bus, reports = ReplayBus(record=False), []
+    pipe = EcuPipeline(keep_reports=None)
+    service = EcuService(bus, pipe, emit=lambda e: None)
+    drive(service, bus, frames, tick_s=tick_s)
+    assert bus.sent_count > 0                                # the cyclic frames went out
+    return list(pipe.reports)
+
+
+@pytest.mark.parametrize("cycle_ms, lose_every", [(10, 0), (1, 37)])
+def test_batch_path_equals_the_live_service(tmp_path, cycle_ms, lose_every):
+    log = tmp_path / "plant.log"
+    with open(os.devnull, "w") as null, contextlib.redirect_stdout(null):
+        assert plant_main(["--log", str(log), "--starts", "1" if cycle_ms == 1 else "2", "--idle", "0.3",
+                           "--initial-rest", "0.2", "--cycle-ms", str(cycle_ms), "--speed-noise-rpm", "2",
+                           "--isg-disturbance-nm", "3", "--seed", "1"]) == 0
+    frames = list(iter_can_messages([log]))
+    if lose_every:     # every n-th input frame lost: partial samples, predictions across the gaps
+        frames = [m for k, m in enumerate(frames) if m.arbitration_id not in (0x100, 0x101) or k % lose_every]
+        log = tmp_path / "lossy.log"
+        with open(log, "w") as f:
+            for m in frames:
+                f.write(f"({m.timestamp:.6f}) can0 {m.arbitration_id:03X}#{bytes(m.data).hex().upper()}\n")
+    live = _live_reports(frames)
+    batch = analyze_logs([log], keep_windows=False)
+    assert len(live) == len(batch.starts) >= 1
+    for want, got in zip(live, batch.starts):
+        assert got.report.window is None and got.truth is not None
+        a, b = want.to_dict(), got.report.to_dict()
+        a.pop("analysis_ms"), b.pop("analysis_ms")
+        assert a == b                                       # every number, bit for bit
+        assert want.model_after == got.report.model_after   # the learned parameters the ECU goes on with
+    if lose_every:
+        assert batch.frames["lost_frames"] > 0 and batch.frames["unpaired"] > 0
