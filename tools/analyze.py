@@ -51,6 +51,11 @@ from tools.logio.units import parse_pairs, resolve_roles
 from tools.plot import Recorder, plot_starts, print_table, require_matplotlib
 from tools.replay import Analyzer
 
+# frames per chunk read (tools.logio): a chunk's decoded columns are what the replay holds at once
+# (65,536 frames: about 70 starts of a 10 ms plant log, ~10 MB)
+CHUNK_FRAMES = 65536
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.print_usage(sys.stderr)
@@ -237,7 +242,7 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
                         tick_ms / 1000.0, dict(sampling or {}), estimate_timing, keep_windows=keep_windows)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
-        source = LogSource([src], stdin=stdin)
+        source = LogSource([src], stdin=stdin, chunk_size=CHUNK_FRAMES)
         try:
             analyzer.run("<stdin>" if src == "-" else str(src), source, progress or (lambda n: None))
         finally:

@@ -224,7 +224,10 @@ class Analyzer:
                     t0, next_tick = t, t + 0.5 * tick_s
                 while t > next_tick:
                     idle = 0 if busy else idle + 1
+                    reports = svc.reports
                     svc.tick(next_tick)
+                    if svc.reports != reports:       # a report: into `starts` now, its window freed
+                        self._collect(final=False)
                     busy = False
                     k += 1
                     if idle >= 4:                # a quiet bus: the timeout state has settled
