@@ -160,7 +160,8 @@ class Eskf:
         self._measured = (4, 5) if tuning.speed_model == "mean" else (0, 1)    # the states H reads
         self._hsl = slice(self._measured[0], self._measured[1] + 1)
         self._r = sigma ** 2
-        self._eye46 = np.eye(4, 6)
+        self._joseph = (np.eye(4, 8), np.zeros((8, 8)))     # J and blockdiag(P, R) of the update
+        self._joseph[1][6:, 6:] = self.R
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -294,11 +295,14 @@ class Eskf:
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
             s += k @ self.y
-            # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept
+            # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
+            # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
             k4 = k[:4]
-            ikh = self._eye46.copy()                    # I − K H: H reads the two states of _hsl
-            ikh[:, self._hsl] -= k4
-            p4 = ikh @ p @ ikh.T + r * (k4 @ k4.T)
+            jac, big = self._joseph
+            jac[:, self._hsl] = -k4
+            jac[:, 6:] = k4
+            big[:6, :6] = p
+            p4 = jac @ big @ jac.T
             self.x_post = s
             v[:4] = s[:4]
             self.P = 0.5 * (p4 + p4.T)
