@@ -173,6 +173,16 @@ def offline_analysis(tmp: Path, starts: int) -> dict:
         res.update(json.loads(res_file.read_text() or "{}"))
     out["analysis"] = res
     out["s_per_start"] = round(res["wall_s"] / starts, 4)
+    out["cpu_ms_per_start"] = round(1e3 * res["cpu_s"] / starts, 2)
+    if out.get("tool") == "python -m tools.analyze" and starts > 1:
+        # issue 18.5's figure: the CPU a start adds, beyond the fixed cost of a run (interpreter,
+        # imports, first calls) that a 1-start log of the same plant measures
+        one = tmp / "one_start.log"
+        run_child([PY, "-m", "plant", "--log", str(one), "--starts", "1"])
+        fixed = run_child([PY, "-m", "tools.analyze", str(one), "-q"])
+        if fixed["rc"] == 0:
+            out["cpu_s_one_start_log"] = fixed["cpu_s"]
+            out["cpu_ms_per_added_start"] = round(1e3 * (res["cpu_s"] - fixed["cpu_s"]) / (starts - 1), 2)
     return out
 
 
