@@ -109,11 +109,13 @@ def test_every_rejection_reason_is_counted_and_none_reaches_a_sample():
     samples = run(dec, msgs)
     for _, m in bad:
         assert dec.accept(m, t) is False
-    # decode failures: cantools raising on an otherwise valid frame
-    original = db.decode_message
+    # decode failures: cantools raising on an otherwise valid frame (the message's fast reader
+    # left out, as for a message it cannot read: ecu.frames.signal_reader)
+    original, reader = db.decode_message, dec.streams[ENG].read
     db.decode_message = lambda *a, **k: (_ for _ in ()).throw(ValueError("boom"))
+    dec.streams[ENG].read = None
     assert dec.accept(frame(ENG, good, t), t) is False
-    db.decode_message = original
+    db.decode_message, dec.streams[ENG].read = original, reader
     ignored = frame(0x1F0, bytes(8), t)                       # PlantTruth: a contract ID, not an input
     assert dec.accept(ignored, t) is False
     samples += run(dec, cycle_frames(db, 8) + cycle_frames(db, 9))
