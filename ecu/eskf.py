@@ -284,7 +284,8 @@ class Eskf:
         else:
             p = phi4 @ self.P @ phi4.T + q
         self.x_prior = s
-        if engine_speed == engine_speed and isg_speed == isg_speed:     # both measured (not NaN)
+        isfinite = math.isfinite
+        if isfinite(engine_speed) and isfinite(isg_speed):             # both measured
             ia, ib = self._measured
             r = self._r
             y0, y1 = engine_speed - s[ia], isg_speed - s[ib]
@@ -294,7 +295,7 @@ class Eskf:
             k = p[:, self._hsl] @ s_inv                 # K = P Hᵀ S⁻¹
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
-            s += k @ self.y
+            s = s + k @ self.y                          # (a new array: x_prior stays the prior)
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
             # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
             k4 = k[:4]
@@ -328,7 +329,7 @@ class Eskf:
             v[:4] = s[:4]
             self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         self._limit_twist()
-        if isg_speed == isg_speed and math.isfinite(isg_torque):
+        if isfinite(isg_speed) and isfinite(isg_torque):
             self._check_lash(ts, isg_torque, isg_speed)
         else:
             self._isg_history = []

@@ -65,3 +65,20 @@ def test_batch_path_equals_the_live_service(tmp_path, cycle_ms, lose_every):
         assert want.model_after == got.report.model_after   # the learned parameters the ECU goes on with
     if lose_every:
         assert batch.frames["lost_frames"] > 0 and batch.frames["unpaired"] > 0
+
+
+def test_eskf_keeps_its_prior_and_treats_inf_as_lost():
+    """x_prior is the prediction (not the updated state); a non-finite speed is a lost one."""
+    from ecu.eskf import Eskf
+    from ecu.model import DrivetrainModel
+    e = Eskf(DrivetrainModel())
+    e.warm(0.01)
+    e.reset(50.0, 100.0)
+    e.step(0.01, 20.0, 52.0, 103.0)
+    assert not (e.x_prior == e.x_post).all()
+    e2 = Eskf(DrivetrainModel())
+    e2.warm(0.01)
+    for f, speed in ((e, float("inf")), (e2, float("nan"))):
+        f.reset(50.0, 100.0)
+        f.step(0.01, 20.0, speed, 101.0)
+    assert (e.x == e2.x).all() and (e.P == e2.P).all()

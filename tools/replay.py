@@ -5,6 +5,10 @@ with our DBC through ecu.service.EcuService itself, ticking on the log's clock; 
 every role moved to one sample clock (ecu.resample) and fed to the pipeline as samples.  It keeps
 the starts, the aborted ones, the frame statistics and the warnings; tools.analyze turns them
 into its API results, its table and its JSON.
+
+With our DBC the log is streamed: the service sends no cyclic frames (nobody reads them here),
+each report goes into the results at the tick that made it, and of the decoded frames only the
+truth that a report still to come may need is kept, so the memory does not grow with the log.
 """
 from __future__ import annotations
 
