@@ -157,11 +157,13 @@ class EcuPipeline:
         values); T̂_spring the elastic part T(θ̂), which the resonance search uses."""
         fired = bool(fuel_injection) if fuel_injection is not None else \
             engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm
-        row = (t, dt, engine_speed, isg_speed, isg_torque, self.eskf.damper_torque, fired, filled, self.eskf.valid,
-               self.eskf.spring_torque)
+        eskf = self.eskf
+        row = (t, dt, engine_speed, isg_speed, isg_torque, eskf.damper_torque, fired, filled, eskf.valid,
+               eskf.spring_torque)
         self._history.append(row)
         if self._window is not None:
             self._window.append(row)
+        return row
 
     def feed(self, sample: Sample) -> list:
         """Process one sample; returns the events it caused (StartBegun/StartReport/StartAborted).
@@ -204,12 +206,12 @@ class EcuPipeline:
         isg_speed = sample.isg_speed if has_isg else est_isg
         self._fuel = fuel
         self.last_t = sample.t
-        self._record(sample.t, cycle, engine_speed, isg_speed, isg_torque, fuel,
-                     (0 if has_engine else FILLED_ENGINE) | (0 if has_isg else FILLED_ISG))
+        row = self._record(sample.t, cycle, engine_speed, isg_speed, isg_torque, fuel,
+                           (0 if has_engine else FILLED_ENGINE) | (0 if has_isg else FILLED_ISG))
         was_armed = self.detector.phase == "armed"
         change = self.detector.update(self._clock, engine_speed * RPM_PER_RAD_S, isg_torque, fuel)
-        torque = self.eskf.damper_torque
-        if abs(torque) > 10.0 and self.eskf.valid:
+        torque, valid = row[5], row[8]          # the ESKF's T̂_damper and validity of this step
+        if abs(torque) > 10.0 and valid:
             self._flank = 1.0 if torque > 0 else -1.0
         if self.detector.phase == "armed" and not was_armed:
             # engine at rest: the chain is unloaded and the teeth rest on the flank the last
