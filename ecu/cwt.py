@@ -55,6 +55,18 @@ def _psi_hat(sw, omega0):
     return np.where(sw > 0, 2.0 * np.exp(-0.5 * (sw - omega0) ** 2), 0.0)
 
 
+@lru_cache(maxsize=4)
+def _filter_bank(fs, n_pad, scales_s, omega0):
+    """psi_hat of each scale on the n_pad-point DFT circle, periodised with 2·pi·fs (MorletCwt).
+    It depends on the window only through n_pad, so start windows of a few samples more or less
+    share it: at 1 kHz it is 40 × 4096 exponentials, 5.5 ms of each post-start analysis."""
+    omega = 2 * np.pi * np.fft.fftfreq(n_pad, 1.0 / fs)          # rad/s
+    scales = np.array(scales_s)
+    bank = sum(_psi_hat(scales[:, None] * (omega + 2 * np.pi * fs * m), omega0) for m in (0, 1))
+    bank.setflags(write=False)
+    return bank
+
+
 def _check(fs, vpo, f_min, f_max, omega0, pad="reflect", detrend=None):
     """Raise ValueError for invalid arguments (all frequencies in Hz)."""
     fin = lambda v: v is not None and np.isfinite(v)  # noqa: E731
@@ -126,9 +138,7 @@ class MorletCwt:
         # Filter bank on the full DFT circle: the DTFT of the *sampled* wavelet, i.e. psi_hat
         # periodised with 2·pi·fs (its tail above Nyquist folds onto negative bins). Then W is
         # exactly the discrete convolution of x with (1/s)·psi*(t/s)·dt, with no jump at Nyquist.
-        omega = 2 * np.pi * np.fft.fftfreq(self.n_pad, 1.0 / fs)          # rad/s
-        self._bank = sum(_psi_hat(self.scales_s[:, None] * (omega + 2 * np.pi * fs * m), omega0)
-                         for m in (0, 1))
+        self._bank = _filter_bank(self.fs, self.n_pad, tuple(self.scales_s.tolist()), self.omega0)
         d_s = np.minimum(np.arange(n), n - 1 - np.arange(n)) / fs       # distance to edge [s]
         self.efold_s = _EFOLD * self.scales_s                            # COI e-folding time
         self.coi_mask = d_s[None, :] >= self.efold_s[:, None]
