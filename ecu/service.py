@@ -82,6 +82,7 @@ class EcuService:
         # scipy's expm stays off the ticks
         pipeline.set_input_cycle(pipeline.cycle_s or self.decoder.cycle_s)
         self._warm_analysis()
+        self._warmed_cycle_s = pipeline.cycle_s
         self.store = store
         if store is not None:       # start ids go on from the last one the store has seen
             pipeline.start_id = max(pipeline.start_id, store.last_start_id)
@@ -264,6 +265,12 @@ class EcuService:
             self._store_write()
         for event in self.pipeline.complete_analysis():
             self._handle(event)
+        if self.pipeline.cycle_s != self._warmed_cycle_s:
+            # the input cycle was measured other than the DBC's (a plant at --cycle-ms 1): the
+            # analysis's first-call costs at that rate (its filter bank) here, after the sends,
+            # not in the first start's report tick
+            self._warmed_cycle_s = self.pipeline.cycle_s
+            self._warm_analysis()
         self.ticks += 1
         self.slot += 1
 
