@@ -71,14 +71,18 @@ class ClampingEncoder(ProtectedEncoder):
 class EcuService:
     def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
                  max_starts: int | None = None, tick_s: float = 0.02, emit=None,
-                 send_offset_s: float = SEND_OFFSET_S, verifier=None):
+                 send_offset_s: float = SEND_OFFSET_S, verifier=None, cyclic_output: bool = True):
         self.bus = bus
+        # False: no EcuTorqueEstimate/EcuStatus (a replay of a log, where nobody reads them: their
+        # encoding was a fifth of tools.analyze's time); the estimator and the results are the same
+        self.cyclic_output = cyclic_output
         self.db = db if db is not None else dbc.load()
         self.pipeline = pipeline
         self.decoder = InputDecoder(self.db, verifier=verifier)     # verifier: SecOC (--auth)
         # scipy's expm stays off the ticks
         pipeline.set_input_cycle(pipeline.cycle_s or self.decoder.cycle_s)
         self._warm_analysis()
+        self._warmed_cycle_s = pipeline.cycle_s
         self.store = store
         if store is not None:       # start ids go on from the last one the store has seen
             pipeline.start_id = max(pipeline.start_id, store.last_start_id)
@@ -231,6 +235,8 @@ class EcuService:
 
     def _send_cyclic(self) -> None:
         """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
+        if not self.cyclic_output:
+            return
         # blind (--identify) before the first start identified a model: the ESKF runs on a placeholder
         valid = 0 if self.timed_out or self.distrusted or not self.pipeline.estimating or \
             self.pipeline.model_source == "blind" else 1
@@ -259,6 +265,12 @@ class EcuService:
             self._store_write()
         for event in self.pipeline.complete_analysis():
             self._handle(event)
+        if self.pipeline.cycle_s != self._warmed_cycle_s:
+            # the input cycle was measured other than the DBC's (a plant at --cycle-ms 1): the
+            # analysis's first-call costs at that rate (its filter bank) here, after the sends,
+            # not in the first start's report tick
+            self._warmed_cycle_s = self.pipeline.cycle_s
+            self._warm_analysis()
         self.ticks += 1
         self.slot += 1
 

@@ -51,6 +51,11 @@ from tools.logio.units import parse_pairs, resolve_roles
 from tools.plot import Recorder, plot_starts, print_table, require_matplotlib
 from tools.replay import Analyzer
 
+# frames per chunk read (tools.logio): a chunk's decoded columns are what the replay holds at once
+# (65,536 frames: about 70 starts of a 10 ms plant log, ~10 MB)
+CHUNK_FRAMES = 65536
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):
         self.print_usage(sys.stderr)
@@ -213,10 +218,13 @@ class LogAnalysis:
 
 def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, sampling=None, estimate_timing=None,
                  identify=None, learn=True,
-                 vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3, progress=None, stdin=None) -> LogAnalysis:
+                 vpo=15, tick_ms=20.0, gear_ratio_tolerance=0.3, progress=None, stdin=None,
+                 keep_windows=True) -> LogAnalysis:
     """Analyse the logs and return all of it (starts, aborted starts, frame counts, warnings);
     ``analyze`` returns only the starts.  Arguments as ``analyze``; ``progress(n)`` is called
-    with the number of frames of each chunk read."""
+    with the number of frames of each chunk read; keep_windows=False: the starts' reports keep
+    no window and no true torque (what the table and the JSON need: the memory of a long log
+    then stays flat)."""
     from tools.logio.base import FrameCounts
     from tools.logio.readers import LogSource, expand_sources
     db = load_db(dbc)
@@ -231,10 +239,10 @@ def analyze_logs(paths, dbc=None, mapping=None, params=None, *, units=None, samp
         identify = params is None and dbc is not None and not contract
     analyzer = Analyzer(db, roles, contract, make_pipeline(load_params_model(params), learn, vpo, tick_ms,
                                                            bool(identify), gear_ratio_tolerance),
-                        tick_ms / 1000.0, dict(sampling or {}), estimate_timing)
+                        tick_ms / 1000.0, dict(sampling or {}), estimate_timing, keep_windows=keep_windows)
     counts, warnings = FrameCounts().as_dict(), []
     for src in expand_sources(paths):
-        source = LogSource([src], stdin=stdin)
+        source = LogSource([src], stdin=stdin, chunk_size=CHUNK_FRAMES)
         try:
             analyzer.run("<stdin>" if src == "-" else str(src), source, progress or (lambda n: None))
         finally:
@@ -284,7 +292,8 @@ def run(args) -> int:
                               sampling=parse_pairs(args.sampling, "--sampling", "mean|point"),
                               estimate_timing=args.estimate_timing, identify=args.identify or None,
                               learn=not args.no_learn, vpo=args.vpo, tick_ms=args.tick_ms,
-                              gear_ratio_tolerance=args.gear_ratio_tolerance, progress=bar.update)
+                              gear_ratio_tolerance=args.gear_ratio_tolerance, progress=bar.update,
+                              keep_windows=bool(args.plot))
     for w in result.warnings:
         print(f"warning: {w}", file=sys.stderr)
     result.check_input()
