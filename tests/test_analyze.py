@@ -22,6 +22,7 @@ from tools.analyze import main
 from tools.logio.readers import iter_can_messages
 from tools.logio.units import RPM, factor
 from tools.rig.replay_bus import ReplayBus
+from oem_support import OEM_DBC
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -259,20 +260,6 @@ def test_a_log_without_timestamps_is_bad_input(log2, tmp_path):
 
 
 # ---- a foreign DBC -------------------------------------------------------------------------
-OEM_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: EMS MCU
-BO_ 790 EMS_Engine: 8 EMS
- SG_ EMS_EngSpd : 7|16@0- (0.25,0) [-8192|8191.75] "1/min" MCU
- SG_ EMS_FuelInj : 16|1@1+ (1,0) [0|1] "" MCU
-BO_ 1153 MCU_Status: 8 MCU
- SG_ MCU_TrqAct : 0|16@1+ (0.1,-500) [-500|6053.5] "Nm" EMS
- SG_ MCU_Spd : 16|16@1- (0.25,0) [-8192|8191.75] "rpm" EMS
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 10000;
-BA_ "GenMsgCycleTime" BO_ 790 {engine_ms};
-BA_ "GenMsgCycleTime" BO_ 1153 10;
-"""
 OEM_MAP = ["--map", "engine_speed=EMS_Engine.EMS_EngSpd", "--map", "motor_speed=MCU_Status.MCU_Spd",
            "--map", "motor_torque=MCU_Status.MCU_TrqAct", "--map", "fuel_injection=EMS_Engine.EMS_FuelInj"]
 

@@ -23,6 +23,7 @@ from dbc.errors import UsageError
 from tools.fleet import discover as fd
 from tools.fleet.runner import run_fleet
 from tools.fleet.table import VARYING, complete, read_table, write_table
+from oem_support import OEM_DBC
 
 SHORT = ["--starts", "2", "--idle", "0.3", "--initial-rest", "0.2", "--speed-noise-rpm", "0.5"]
 
@@ -139,20 +140,6 @@ def test_a_rerun_analyses_nothing_and_a_changed_file_again(fleet, tmp_path, exec
     assert run_fleet([dataclasses.replace(entries[0], options=other)], cache, executor=executor).analysed == 1
 
 
-OEM_DBC = """VERSION ""
-NS_ :
-BS_:
-BU_: EMS MCU
-BO_ 790 EMS_Engine: 8 EMS
- SG_ EMS_EngSpd : 7|16@0- (0.25,0) [-8192|8191.75] "1/min" MCU
- SG_ EMS_FuelInj : 16|1@1+ (1,0) [0|1] "" MCU
-BO_ 1153 MCU_Status: 8 MCU
- SG_ MCU_TrqAct : 0|16@1+ (0.1,-500) [-500|6053.5] "Nm" EMS
- SG_ MCU_Spd : 16|16@1- (0.25,0) [-8192|8191.75] "rpm" EMS
-BA_DEF_ BO_ "GenMsgCycleTime" INT 0 10000;
-BA_ "GenMsgCycleTime" BO_ 790 10;
-BA_ "GenMsgCycleTime" BO_ 1153 10;
-"""
 OEM_MAP = ("engine_speed=EMS_Engine.EMS_EngSpd;motor_speed=MCU_Status.MCU_Spd;"
            "motor_torque=MCU_Status.MCU_TrqAct;fuel_injection=EMS_Engine.EMS_FuelInj")
 
@@ -178,7 +165,7 @@ def oem_log(src: Path, dst: Path, dbc_path: Path) -> Path:
 
 def test_a_manifest_mixes_dbcs_with_their_maps(fleet, tmp_path, executor):
     from ecu.model import DrivetrainModel
-    (tmp_path / "oem.dbc").write_text(OEM_DBC)
+    (tmp_path / "oem.dbc").write_text(OEM_DBC.format(engine_ms=10))
     oem_log(fleet / "veh_a" / "day1.log", tmp_path / "logs" / "oem_day1.log", tmp_path / "oem.dbc")
     (tmp_path / "nominal.json").write_text(json.dumps(DrivetrainModel().as_dict()))
     shutil.copy(fleet / "veh_a" / "day1.log", tmp_path / "logs" / "ours_day1.log")

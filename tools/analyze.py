@@ -47,6 +47,7 @@ import numpy as np
 
 from dbc.cli import prog
 from dbc.errors import UsageError
+from tools.cli import UsageParser
 from tools.logio.units import parse_pairs, resolve_roles
 from tools.plot import Recorder, plot_starts, print_table, require_matplotlib
 from tools.replay import Analyzer
@@ -56,15 +57,8 @@ from tools.replay import Analyzer
 CHUNK_FRAMES = 65536
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=prog("tools.analyze"), description=__doc__.split("\n")[0])
+    p = UsageParser(prog=prog("tools.analyze"), description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="+", metavar="LOG", help="log file, directory or - (candump on stdin)")
     p.add_argument("--dbc", metavar="PATH", help="database (.dbc .kcd .arxml .sym; default: ours)")
     p.add_argument("--map", action="append", metavar="ROLE=MESSAGE.SIGNAL",

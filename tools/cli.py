@@ -2,6 +2,7 @@
 input, 130 when interrupted, a traceback only with --debug."""
 from __future__ import annotations
 
+import argparse
 import sys
 
 
@@ -22,3 +23,13 @@ def run_main(run, args, expected: tuple) -> int:
         print(f"error: unexpected {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
 
+
+
+class UsageParser(argparse.ArgumentParser):
+    """argparse with the tools' convention for a bad command line: the usage, then one
+    `error: …` line on stderr, exit 2 (argparse's own exit status for usage errors)."""
+
+    def error(self, message):
+        self.print_usage(sys.stderr)
+        print(f"error: {message}", file=sys.stderr)
+        sys.exit(2)

@@ -33,6 +33,7 @@ import numpy as np
 
 from dbc.cli import prog
 from dbc.errors import UsageError
+from tools.cli import UsageParser
 from tools.logio.base import KIND_DATA, LogError
 from tools.logio.bulkdecode import MessageDecoder
 from tools.logio.readers import LogSource
@@ -513,15 +514,8 @@ class LogDecoder:
                 f"(dlc_mismatch={s['dlc_mismatch']}, decode_errors={s['decode_errors']})")
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=prog("tools.decode"), description=__doc__.split("\n")[0])
+    p = UsageParser(prog=prog("tools.decode"), description=__doc__.split("\n")[0])
     p.add_argument("logs", nargs="+", metavar="LOG", help="log file, directory or - (stdin)")
     p.add_argument("--dbc", required=True, metavar="PATH", help="database (.dbc .kcd .arxml .sym)")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory")

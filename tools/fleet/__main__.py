@@ -22,17 +22,11 @@ import sys
 from pathlib import Path
 
 from dbc.errors import UsageError
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        self.print_usage(sys.stderr)
-        print(f"error: {message}", file=sys.stderr)
-        sys.exit(2)
+from tools.cli import UsageParser
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="python -m tools.fleet", description=__doc__.split("\n")[0].split(" — ")[1])
+    p = UsageParser(prog="python -m tools.fleet", description=__doc__.split("\n")[0].split(" — ")[1])
     p.add_argument("dir", nargs="?", metavar="DIR", help="folder of logs, one sub-folder per vehicle")
     p.add_argument("--manifest", metavar="CSV", help="path,vehicle[,dbc,map,unit,sampling,params] per log")
     p.add_argument("--out", required=True, metavar="TABLE", help="the table: .parquet (pyarrow) or .csv")
