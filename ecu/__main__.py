@@ -15,6 +15,9 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 
+SPIN_S = 0.001       # = ecu.realtime.SPIN_S (not imported here: numpy must not load before the env above)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from dbc.bus import add_bus_arguments
     from dbc.cli import prog
@@ -47,6 +50,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gear-ratio-tolerance", type=float, default=0.3, metavar="PCT",
                    help="a learned gear ratio more than PCT %% off the nominal one is quarantined, not "
                         "learned (default 0.3: i is a design datum; 0 turns the check off)")
+    p.add_argument("--sched-fifo", type=int, metavar="PRIO",
+                   help="real time: run under SCHED_FIFO at PRIO (1-99) with all memory locked (mlockall) "
+                        "where the OS permits it (root, CAP_SYS_NICE or RLIMIT_RTPRIO); a 'warning:' line "
+                        "on stderr for each step it refuses, the ECU then runs without it")
+    p.add_argument("--cpus", metavar="LIST", help="with --sched-fifo: pin the ECU to these CPUs (e.g. 1 or 0,1)")
+    p.add_argument("--spin-ms", type=float, default=1000 * SPIN_S, metavar="MS",
+                   help=f"the cyclic frames' send point: sleep until MS before it, spin the rest "
+                        f"(default {1000 * SPIN_S:g}; 0: sleep only)")
+    p.add_argument("--gc", choices=("quiet", "auto"), default="quiet",
+                   help="quiet (default): Python's garbage collector runs only right after the cyclic "
+                        "sends; auto: whenever the interpreter decides")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
@@ -71,7 +85,7 @@ def run(args) -> int:
     from dbc import secoc
     from dbc.bus import bus_description, open_bus
 
-    from . import identify
+    from . import identify, realtime
     from .analysis import AnalysisConfig
     from .model import DrivetrainModel, load_model
     from .pipeline import EcuPipeline
@@ -85,6 +99,16 @@ def run(args) -> int:
         raise ValueError("--tick-ms must be between 1 and 1000")
     if not 0.0 <= args.gear_ratio_tolerance <= 100.0:
         raise ValueError("--gear-ratio-tolerance must be between 0 and 100 (%)")
+    if args.sched_fifo is not None and not 1 <= args.sched_fifo <= 99:
+        raise ValueError("--sched-fifo must be between 1 and 99")
+    if not 0.0 <= args.spin_ms <= args.tick_ms / 2:
+        raise ValueError("--spin-ms must be between 0 and half of --tick-ms")
+    cpus = None
+    if args.cpus is not None:
+        try:
+            cpus = {int(c) for c in args.cpus.split(",")}
+        except ValueError:
+            raise ValueError(f"--cpus: not a comma-separated list of CPU numbers: {args.cpus!r}") from None
     db = dbc.load(args.dbc)
     try:        # what the ECU receives and sends, checked before the bus is opened
         dbc.require_messages(db, {n: sig for n, sig in dbc.CONTRACT.items() if n != dbc.PLANT_TRUTH})
@@ -149,11 +173,18 @@ def run(args) -> int:
     # the collector's reach, so that a full collection mid-run does not walk ~10⁵ objects (ms)
     gc.collect()
     gc.freeze()
+    realtime.set_timer_slack()      # the kernel wakes the send point's sleep on time, not 50 µs later
+    warnings = realtime.make_realtime(args.sched_fifo, cpus) if args.sched_fifo is not None else []
+    for line in warnings:
+        print(f"warning: {line}", file=sys.stderr, flush=True)
     try:
         service.emit({"event": "ready", **bus_description(bus, args), "tick_ms": args.tick_ms,
                       **({"auth": secoc.PROFILE} if verifier else {}),
-                      "model": model.as_dict(), "from_store": from_store})
-        service.run()
+                      "model": model.as_dict(), "from_store": from_store,
+                      "timing": {"sched_fifo": args.sched_fifo if args.sched_fifo is not None and not any(
+                          w.startswith("SCHED_FIFO") for w in warnings) else None,
+                          "spin_ms": args.spin_ms, "gc": args.gc}})
+        service.run(spin_s=args.spin_ms / 1000.0, quiet_gc=args.gc == "quiet")
     finally:
         bus.shutdown()
         if store is not None:

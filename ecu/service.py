@@ -36,6 +36,7 @@ from dbc.codec import ProtectedEncoder
 
 from .frames import RESTART_GAP_CYCLES, InputDecoder
 from .pipeline import EcuPipeline, StartAborted, StartBegun, StartReport
+from .realtime import SPIN_S, DeadlineWait, QuietCollector
 from .store import Store, StoreError
 
 MAX_FRAMES_PER_TICK = 20000
@@ -109,7 +110,11 @@ class EcuService:
         self.drain_budget_s = None
         self.drain_deferred = 0
         self._clock, self._sleep = time.monotonic, time.sleep     # run() sets the ones it uses
+        self._wait = DeadlineWait(spin_s=0.0)    # run() sets the one it uses (sleep, then spin)
         self.waited_s = 0.0                      # the last tick's wait for its send point
+        self.send_late_s: list[float] = []       # each cyclic send's time after its send point
+        self.wake_late_s: list[float] = []       # each tick's start after its deadline (the OS's wake-up)
+        self.collector: QuietCollector | None = None     # run(): GC only right after the sends
         pipeline.defer_analysis = True           # a start's analysis runs after the tick's sends
 
     def _warm_analysis(self) -> None:
@@ -229,17 +234,33 @@ class EcuService:
             for event in self.pipeline.feed(sample):
                 self._handle(event)
 
-    def _send_cyclic(self) -> None:
-        """EcuTorqueEstimate every tick, EcuStatus every 100 ms, with the state as of now."""
+    def _cyclic_frames(self) -> list:
+        """EcuTorqueEstimate every tick, EcuStatus every 100 ms, encoded with the state as of now."""
         # blind (--identify) before the first start identified a model: the ESKF runs on a placeholder
         valid = 0 if self.timed_out or self.distrusted or not self.pipeline.estimating or \
             self.pipeline.model_source == "blind" else 1
-        self._send(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
-                                             "DisturbanceEst": self.pipeline.eskf.disturbance,
-                                             "EstimateValid": valid})
+        frames = [self._encode(dbc.ECU_TORQUE_ESTIMATE, {"DamperTorqueEst": self.pipeline.eskf.damper_torque,
+                                                         "DisturbanceEst": self.pipeline.eskf.disturbance,
+                                                         "EstimateValid": valid})]
         if self.slot % max(1, round(0.1 / self.tick_s)) == 0:      # on the schedule's grid, so
             # skipped ticks (run()) do not shift EcuStatus's 100 ms phase
-            self._send(dbc.ECU_STATUS, self._status_signals())
+            frames.append(self._encode(dbc.ECU_STATUS, self._status_signals()))
+        return frames
+
+    def _send_cyclic_at(self, send_at: float | None) -> None:
+        """Encode the cyclic frames, wait for `send_at` (run()'s DeadlineWait: a sleep, then a
+        spin), send them, note how late they left, then let the garbage collector run (run(): automatic
+        collection is off, so that it never runs between the deadline and the send)."""
+        frames = self._cyclic_frames()      # encoded first: nothing changes the state until the send
+        self.waited_s = 0.0
+        if send_at is not None:
+            self.waited_s = self._wait(send_at)       # idle, not the tick's cost
+        for msg in frames:
+            self._send_frame(msg)
+        if send_at is not None and len(self.send_late_s) < 100000:
+            self.send_late_s.append(self._clock() - send_at)
+        if self.collector is not None:
+            self.collector.collect()
 
     def tick(self, now: float, send_at: float | None = None) -> None:
         """One tick: receive and estimate; send the cyclic frames at `send_at` (clock of `now`;
@@ -247,14 +268,7 @@ class EcuService:
         in this tick; a finished start's analysis, its store write, then its result frames), so
         that it never moves the cyclic frames."""
         self._receive(now)
-        self.waited_s = 0.0
-        if send_at is not None:
-            wait = send_at - self._clock()
-            if wait > 0:
-                t0 = self._clock()
-                self._sleep(wait)
-                self.waited_s = self._clock() - t0    # idle, not the tick's cost
-        self._send_cyclic()
+        self._send_cyclic_at(send_at)
         if self.store_pending:
             self._store_write()
         for event in self.pipeline.complete_analysis():
@@ -325,13 +339,28 @@ class EcuService:
                                 "(a second sender with valid CRCs?), nothing learned from it")
 
     def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
-            cpu_clock=time.thread_time) -> int:
+            cpu_clock=time.thread_time, spin_s: float = SPIN_S, quiet_gc: bool = True) -> int:
+        """The tick loop until stopped; `spin_s`: the send point's wait spins its last this many
+        seconds (0: sleep only); `quiet_gc`: the garbage collector runs only after the sends."""
         self.rx_clock = rx_clock
         self._clock, self._sleep = clock, sleep
+        self._wait = DeadlineWait(clock, sleep, spin_s)
         self.drain_budget_s = DRAIN_BUDGET * self.tick_s
+        if quiet_gc:
+            self.collector = QuietCollector()
+            self.collector.start()
+        try:
+            return self._loop(clock, sleep, cpu_clock)
+        finally:
+            if self.collector is not None:
+                self.collector.stop()
+
+    def _loop(self, clock, sleep, cpu_clock) -> int:
         deadline = clock()
         while not self.stop_requested:
             start, cpu = clock(), cpu_clock()
+            if len(self.wake_late_s) < 100000:
+                self.wake_late_s.append(start - deadline)
             self.tick(start, send_at=deadline + self.send_offset_s)
             end, cpu = clock(), cpu_clock() - cpu
             if len(self.tick_cost_s) < 100000:
@@ -363,4 +392,9 @@ class EcuService:
                 "drain_deferred": self.drain_deferred,
                 "tick_ms_p50": pct(costs, 0.5), "tick_ms_p99": pct(costs, 0.99), "tick_ms_max": pct(costs, 1.0),
                 "tick_cpu_ms_p99": pct(cpu, 0.99), "tick_cpu_ms_max": pct(cpu, 1.0),
+                "send_late_ms_p50": pct(self.send_late_s, 0.5), "send_late_ms_p99": pct(self.send_late_s, 0.99),
+                "send_late_ms_max": pct(self.send_late_s, 1.0),
+                "wake_late_ms_p50": pct(self.wake_late_s, 0.5), "wake_late_ms_p99": pct(self.wake_late_s, 0.99),
+                "wake_late_ms_max": pct(self.wake_late_s, 1.0),
+                "gc_collections": self.collector.collections if self.collector is not None else None,
                 "frames": self.decoder.summary()}

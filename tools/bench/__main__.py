@@ -77,9 +77,18 @@ def run_ecu(cfg, tmp):
     return out
 
 
+# the bus section's ECU runs under SCHED_FIFO at this priority (where the OS refuses, the ECU
+# says so and the figures are the default scheduler's: ecu_timing.sched_fifo is then null)
+ECU_REALTIME_ARGS = ("--sched-fifo", "50")
+
+
 def run_bus(cfg, tmp):
+    """The ECU as deployed for real time (ECU_REALTIME_ARGS), then a shorter run under the
+    default scheduler beside it (what the OS alone gives on this machine)."""
     from tools.bench.live import timing_run
-    return timing_run(cfg["bus_seconds"])
+    out = timing_run(cfg["bus_seconds"], ECU_REALTIME_ARGS)
+    out["default_scheduler"] = timing_run(min(cfg["bus_seconds"], 60.0))
+    return out
 
 
 def run_load(cfg, tmp):
@@ -174,6 +183,11 @@ def table(r: dict, cfg: dict) -> str:
         row("ecu", f"ECU input path (accept + pairing, {sc['input_path_frames']} plant frames): plain / SecOC",
             f"{sc['ecu_input_us_per_frame_plain']} / {sc['ecu_input_us_per_frame_secoc']} us per frame")
     b = r.get("bus", {})
+    if b.get("timing"):
+        et = b.get("ecu_timing") or {}
+        row("bus", f"ECU {' '.join(b.get('ecu_args') or [])} for {_f(b.get('seconds'), ' s', 0)}: scheduler",
+            (f"SCHED_FIFO {et['sched_fifo']}" if et.get("sched_fifo") else "default (SCHED_FIFO refused: "
+             + "; ".join(b.get("ecu_warnings") or ["?"]) + ")") + f", send-point spin {et.get('spin_ms')} ms, gc {et.get('gc')}")
     for name, t in (b.get("timing") or {}).items():
         row("bus", f"{name} period p50/p99/max (nominal {t['nominal_ms']:g} ms)", _stats(t["period_ms"]))
         row("bus", f"{name} jitter p50/p99/max; drift", _stats(t["jitter_ms"]) +
@@ -183,6 +197,20 @@ def table(r: dict, cfg: dict) -> str:
         s = b.get("ecu_stopped") or {}
         row("bus", "live ECU ticks / overruns / tick wall p99 / max",
             f"{s.get('ticks')} / {s.get('overruns')} / {_f(s.get('tick_ms_p99'), ' ms')} / {_f(s.get('tick_ms_max'), ' ms')}")
+        row("bus", "ECU's own view: wake-up after deadline p99 / max; send after send point p99 / max",
+            f"{_f(s.get('wake_late_ms_p99'), '', 3)} / {_f(s.get('wake_late_ms_max'), ' ms', 3)}; "
+            f"{_f(s.get('send_late_ms_p99'), '', 3)} / {_f(s.get('send_late_ms_max'), ' ms', 3)}")
+        d = b.get("default_scheduler") or {}
+        for name in ("EcuTorqueEstimate", "EcuStatus"):
+            t = (d.get("timing") or {}).get(name)
+            if t:
+                row("bus", f"  beside it, the default scheduler ({_f(d.get('seconds'), ' s', 0)}): {name} jitter p50/p99/max",
+                    _stats(t["jitter_ms"]))
+        ds = d.get("ecu_stopped") or {}
+        if ds:
+            row("bus", "  default scheduler: wake-up after deadline p99 / max; send after send point p99 / max",
+                f"{_f(ds.get('wake_late_ms_p99'), '', 3)} / {_f(ds.get('wake_late_ms_max'), ' ms', 3)}; "
+                f"{_f(ds.get('send_late_ms_p99'), '', 3)} / {_f(ds.get('send_late_ms_max'), ' ms', 3)}")
         row("bus", "ECU peak RSS (VmHWM)", _f(b.get("ecu_rss_mb"), " MB"))
         st = b.get("startup") or {}
         row("startup", "ECU spawn -> ready line / first frame", f"{_f(st.get('ecu_ready_s'), ' s', 3)} / {_f(st.get('ecu_first_frame_s'), ' s', 3)}")

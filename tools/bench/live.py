@@ -32,8 +32,9 @@ def _first_after(t: np.ndarray, ids: np.ndarray, can_id: int, t_spawn: float):
     return round(float(sel.min()) - t_spawn, 3) if sel.size else None
 
 
-def timing_run(seconds: float) -> dict:
-    """Listener, ECU and plant for ``seconds``: output timing of both, start-up, ECU memory."""
+def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
+    """Listener, ECU and plant for ``seconds``: output timing of both, start-up, ECU memory;
+    ``ecu_args``/``plant_args``: extra command-line options of each."""
     from tools.bench.bus import timing
 
     group = unique_group()
@@ -44,14 +45,14 @@ def timing_run(seconds: float) -> dict:
     try:
         listen.wait_for("ready", 30)
         t_ecu = time.time()
-        ecu = Proc("ecu", ["ecu", *bus_args("udp_multicast", group)])
+        ecu = Proc("ecu", ["ecu", *bus_args("udp_multicast", group), *ecu_args])
         procs.append(ecu)
-        ecu.wait_for("ready", 60)
+        ecu_ready = ecu.wait_for("ready", 60)
         t_ecu_ready = time.time()
         t_plant = time.time()
         starts = int(seconds / 3.56) + 2
         plant = Proc("plant", ["plant", *bus_args("udp_multicast", group), "--starts", str(starts),
-                               "--initial-rest", "0.2"])
+                               "--initial-rest", "0.2", *plant_args])
         procs.append(plant)
         plant.wait_for("ready", 60)
         t_plant_ready = time.time()
@@ -68,9 +69,14 @@ def timing_run(seconds: float) -> dict:
         t_to = t[ids == 0x100].max() if (ids == 0x100).any() else t.max()
         keep = (t >= t_from) & (t <= t_to)
         return {"seconds": seconds, "timing": timing(t[keep], ids[keep]),
+                "ecu_args": list(ecu_args), "ecu_timing": ecu_ready.get("timing"),
+                "ecu_warnings": [ln for ln in ecu.stderr_lines if ln.startswith("warning:")],
                 "ecu_rss_mb": rss, "ecu_stopped": {k: stopped.get(k) for k in
                                                    ("ticks", "overruns", "skipped_ticks", "tick_ms_p50", "tick_ms_p99",
-                                                    "tick_ms_max", "reports")},
+                                                    "tick_ms_max", "tick_cpu_ms_p99", "tick_cpu_ms_max", "reports",
+                                                    "send_late_ms_p50", "send_late_ms_p99", "send_late_ms_max",
+                                                    "wake_late_ms_p50", "wake_late_ms_p99", "wake_late_ms_max",
+                                                    "gc_collections")},
                 "startup": {"ecu_ready_s": round(t_ecu_ready - t_ecu, 3),
                             "ecu_first_frame_s": _first_after(t, ids, 0x200, t_ecu),
                             "plant_ready_s": round(t_plant_ready - t_plant, 3),
@@ -172,6 +178,6 @@ def load_run(rates, seconds: float, udp_rates=()) -> dict:
             "udp_first_loss_rate": bad_udp[0] if bad_udp else None}
 
 
-if __name__ == "__main__":
+if __name__ == "__main__":      # python -m tools.bench.live SECONDS [ECU OPTIONS...]
     import sys
-    print(json.dumps(timing_run(float(sys.argv[1]) if len(sys.argv) > 1 else 5.0), indent=1))
+    print(json.dumps(timing_run(float(sys.argv[1]) if len(sys.argv) > 1 else 5.0, sys.argv[2:]), indent=1))

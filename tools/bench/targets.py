@@ -34,7 +34,7 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     for name in ("EcuTorqueEstimate", "EcuStatus"):
         v = get(r, "bus", "timing", name, "jitter_ms", "p99")
         # quick: a 3 s run, ~150 periods: the p99 is one of the worst two
-        add(f"{name} period jitter p99 <= 1 ms", v, v is not None and v <= 1.0, small_run_judges=False)
+        add(f"{name} period jitter p99 <= 0.5 ms", v, v is not None and v <= 0.5, small_run_judges=False)
         d = get(r, "bus", "timing", name, "drift_ms_per_10min")
         e = get(r, "bus", "timing", name, "drift_2sigma_ms_per_10min")
         secs = get(r, "bus", "seconds")
