@@ -37,8 +37,9 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis", "store", "memory")
+SECTIONS = ("plant", "ecu", "bus", "live", "load", "flood", "decode", "analysis", "store", "memory")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
+README = Path(__file__).resolve().parents[2] / "README.md"
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
 
@@ -55,7 +56,10 @@ def _config(args) -> dict:
             "secoc_frames": 2_000 if quick else 20_000, "secoc_repeat": 3 if quick else 7,
             "store_writes": 200 if quick else 2000,
             "memory_starts": 40 if quick else 1000,
-            "flood_rate": 10000.0, "flood_starts": 1 if quick else 3}
+            "flood_rate": 10000.0, "flood_starts": 1 if quick else 3,
+            # live: a run holds a start (crank at 0.2 s, analysed ~3.5 s later) from 5 s on
+            "repeat": args.repeat if args.repeat is not None else 1 if quick else 3,
+            "live_seconds": 5.0 if quick else 15.0}
 
 
 # --------------------------------------------------------------------------- sections
@@ -91,6 +95,11 @@ def run_bus(cfg, tmp):
     return out
 
 
+def run_live(cfg, tmp):
+    from tools.bench.live import two_process_figures
+    return two_process_figures((10.0, 1.0), cfg["live_seconds"], cfg["repeat"], ECU_REALTIME_ARGS)
+
+
 def run_load(cfg, tmp):
     from tools.bench.live import load_run
     return load_run(cfg["load_rates"], cfg["load_seconds"], cfg["udp_rates"])
@@ -122,7 +131,7 @@ def run_memory(cfg, tmp):
     return rss_over_starts(cfg["memory_starts"])
 
 
-NEEDS_BUS = {"bus", "load", "flood"}
+NEEDS_BUS = {"bus", "live", "load", "flood"}
 
 
 # ------------------------------------------------------------------------------ table
@@ -147,7 +156,9 @@ def table(r: dict, cfg: dict) -> str:
         rows.append((section, metric, value))
 
     m = r.get("meta", {})
-    row("machine", f"{m.get('cpus')} CPUs, python {m.get('python')}; load average at start / end",
+    mach = m.get("machine") or {}
+    row("machine", f"{mach.get('cpu_model')}, {m.get('cpus')} logical cores, python {m.get('python')}, "
+        f"numpy {mach.get('numpy')}; load average at start / end",
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_start', ()))} / "
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_end', ()))}")
 
@@ -156,7 +167,9 @@ def table(r: dict, cfg: dict) -> str:
             row(key, "(not measured)", res.get("skipped") or "error: " + res["error"])
     e = r.get("ecu", {})
     for cyc, t in (e.get("ticks") or {}).items():
-        row("ecu", f"tick CPU p50/p99/max, {cyc} input ({t['frames']} frames, {t['ticks']} ticks)", _stats(t["cpu_ms"]))
+        row("ecu", f"tick CPU p50/p99/max, {cyc} input ({t['frames']} frames, {t['ticks']} ticks): thread", _stats(t["cpu_ms"]))
+        if t.get("process_cpu_ms"):
+            row("ecu", f"  the same ticks: process CPU (all threads) p50/p99/max", _stats(t["process_cpu_ms"]))
         row("ecu", f"tick wall p50/p99/max, {cyc} input; ticks over 20 ms", _stats(t["wall_ms"]) + f"; {t['overruns']}")
         row("ecu", f"  without the {len(t['report_tick_cpu_ms'])} report ticks: CPU p50/p99/max; report ticks",
             _stats(t["cpu_ms_without_report_ticks"]) + "; " + ", ".join(f"{c:.1f}" for c in t["report_tick_cpu_ms"]) + " ms")
@@ -173,7 +186,9 @@ def table(r: dict, cfg: dict) -> str:
     ms = e.get("model_switch") or {}
     if ms:
         row("ecu", "ESKF adopts learned model (report tick): default BLAS threads vs OPENBLAS_NUM_THREADS=1",
-            f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} CPU")
+            f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} "
+            f"process CPU (all threads); calling thread only {_f(ms.get('default_blas_threads_thread_ms'), '', 3)} "
+            f"vs {_f(ms.get('openblas_1_thread_thread_ms'), ' ms', 3)}")
     sc = e.get("secoc") or {}
     if "skipped" in sc:
         row("ecu", "SecOC (--fd --auth) cost per frame", "not measured: " + sc["skipped"])
@@ -215,6 +230,22 @@ def table(r: dict, cfg: dict) -> str:
         st = b.get("startup") or {}
         row("startup", "ECU spawn -> ready line / first frame", f"{_f(st.get('ecu_ready_s'), ' s', 3)} / {_f(st.get('ecu_first_frame_s'), ' s', 3)}")
         row("startup", "plant spawn -> ready line / first frame", f"{_f(st.get('plant_ready_s'), ' s', 3)} / {_f(st.get('plant_first_frame_s'), ' s', 3)}")
+    lv = r.get("live", {})
+    for cyc, x in lv.items() if isinstance(lv, dict) and "skipped" not in lv and "error" not in lv else ():
+        sp, n = x["spread"], x["repeat"]
+        mmm = lambda k, unit=" ms": "-" if not sp.get(k) else \
+            " / ".join(_f(sp[k][q], "", 3) for q in ("min", "median", "max")) + unit
+        inproc = get(r, "ecu", "ticks", cyc, "wall_ms")
+        label = f"{cyc} input, plant + ECU {' '.join(x['ecu_args'])} as two processes, {n} x {x['seconds']:g} s"
+        row("live", f"{label}: min / median / max over the runs of", "")
+        row("live", "  tick wall p50", mmm("tick_ms_p50") + (f"  (in-process {_f(inproc['p50'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick wall p99", mmm("tick_ms_p99") + (f"  (in-process {_f(inproc['p99'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick wall max", mmm("tick_ms_max") + (f"  (in-process {_f(inproc['max'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick CPU p99 (ECU thread)", mmm("tick_cpu_ms_p99"))
+        row("live", "  overruns", mmm("overruns", ""))
+        row("live", "  post-start analysis, the run's longest", mmm("analysis_ms_max"))
+        for name in ("EcuTorqueEstimate", "EcuStatus"):
+            row("live", f"  {name} jitter p99", mmm(f"{name}_jitter_ms_p99"))
     ld = r.get("load", {})
     for s in ld.get("ecu") or []:
         again = s.get("first_try")
@@ -295,10 +326,12 @@ def table(r: dict, cfg: dict) -> str:
 
 # -------------------------------------------------------------------------------- main
 def _meta(args, cfg) -> dict:
-    return {"command": "python -m tools.bench " + " ".join(sys.argv[1:] if args._argv is None else args._argv),
+    from tools.bench.machine import describe
+    argv = sys.argv[1:] if args._argv is None else list(args._argv)
+    return {"command": " ".join(["python -m tools.bench", *argv]),
             "mode": "quick" if args.quick else "long" if args.long else "default", "config": cfg,
-            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
-            "load_avg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": describe(argv),
+            "load_avg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
             "multicast": _bus_ok()}
 
 
@@ -315,7 +348,12 @@ def parse_args(argv=None):
     p.add_argument("--frames", type=int, metavar="N", help="frames of the decode log (default 1,000,000)")
     p.add_argument("--seconds", type=float, metavar="S", help="bus timing run length (default 15, --long 600)")
     p.add_argument("--only", metavar="SECTION,...", help="comma-separated subset of: " + ",".join(SECTIONS))
-    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--repeat", type=int, metavar="N", help="live two-process runs per input cycle: min / median / "
+                   "max over N (default 3, --quick 1)")
+    p.add_argument("--json", metavar="PATH", help="write all figures as JSON (with the machine's description)")
+    p.add_argument("--readme", nargs="?", const=str(README), metavar="PATH",
+                   help="rewrite the table between the bench-table markers of the README (default: the "
+                        "repository's README.md) with this run's table, its command and machine")
     p.add_argument("--keep", metavar="DIR", help="keep the generated logs and outputs in DIR")
     args = p.parse_args(argv)
     args._argv = argv
@@ -323,6 +361,14 @@ def parse_args(argv=None):
     bad = [s for s in only if s not in SECTIONS]
     if bad or (args.frames is not None and args.frames < 100) or (args.seconds is not None and args.seconds < 1):
         p.error(f"bad --only {bad}" if bad else "--frames must be >= 100 and --seconds >= 1")
+    if args.repeat is not None and not 1 <= args.repeat <= 100:
+        p.error("--repeat must be between 1 and 100")
+    if args.readme is not None:      # before the run: a README without the markers fails in a second
+        from tools.bench.readme import ReadmeError, rewrite
+        try:
+            rewrite(Path(args.readme).read_text(encoding="utf-8"), "")
+        except (OSError, ReadmeError) as exc:
+            p.error(f"--readme {args.readme}: {exc}")
     args.sections = only
     return args
 
@@ -333,7 +379,8 @@ def main(argv=None) -> int:
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_"))
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
-    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load, "flood": run_flood,
+    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "live": run_live, "load": run_load,
+               "flood": run_flood,
                "decode": run_decode, "analysis": run_analysis, "store": run_store,
                "memory": run_memory}
     try:
@@ -358,9 +405,15 @@ def main(argv=None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
     results["meta"]["load_avg_end"] = os.getloadavg()
     results["targets"] = targets(results, cfg)
-    print(table(results, cfg))
+    text = table(results, cfg)
+    print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=str))
+    if args.readme is not None:
+        from tools.bench.readme import block, rewrite
+        path = Path(args.readme)
+        path.write_text(rewrite(path.read_text(encoding="utf-8"), block(text, results["meta"])), encoding="utf-8")
+        print(f"bench: table written into {path}", file=sys.stderr)
     return 0
 
 

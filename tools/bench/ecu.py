@@ -2,8 +2,9 @@
 
 The ECU service runs exactly as ``python -m ecu`` does, tick by tick, on the in-process bus
 (tools.rig.replay_bus) that hands it the plant's pre-encoded frames (plant.simulate + its CAN
-encoder) of each 20 ms of simulated time; per tick the thread's CPU time (``time.thread_time``) and the wall time
-are taken.  The post-start analyses of those runs are captured (ecu.pipeline.analyse wrapped)
+encoder) of each 20 ms of simulated time; per tick the thread's CPU time (``time.thread_time``),
+the process's CPU time (``time.process_time``: all threads, BLAS workers included) and the wall
+time are taken.  The post-start analyses of those runs are captured (ecu.pipeline.analyse wrapped)
 and timed again on their real windows.
 """
 from __future__ import annotations
@@ -67,7 +68,7 @@ def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None):
         service = EcuService(bus, EcuPipeline(cycle_s=cycle_s), tick_s=tick_s, emit=lambda e: None)
         service.decoder.cycle_s = cycle_s        # as a DBC with this GenMsgCycleTime would say
         times = np.array([m.timestamp for m in messages])
-        cpu, wall, report = [], [], []
+        cpu, proc_cpu, wall, report = [], [], [], []
         end = float(times[-1]) + 2 * tick_s
         k, i = 1, 0
         while k * tick_s <= end:
@@ -75,15 +76,17 @@ def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None):
             bus.feed(messages[i:j])
             i = j
             before = service.reports
-            c0, w0 = time.thread_time(), time.perf_counter()
+            c0, p0, w0 = time.thread_time(), time.process_time(), time.perf_counter()
             service.tick(k * tick_s)
             cpu.append(time.thread_time() - c0)
+            proc_cpu.append(time.process_time() - p0)
             wall.append(time.perf_counter() - w0)
             report.append(service.reports > before)
             k += 1
     finally:
         ecu.pipeline.analyse = analyse
     service.report_ticks = np.array(report, bool)
+    service.tick_process_cpu = np.array(proc_cpu)       # all threads' CPU per tick
     return np.array(cpu), np.array(wall), service
 
 
@@ -95,7 +98,8 @@ def tick_costs(cycles_ms=(20.0, 10.0, 1.0), starts: int = 2, capture=None) -> di
         cpu, wall, svc = run_ticks(msgs, cycle_ms / 1000.0, capture=capture if cycle_ms == 10.0 else None)
         rep = svc.report_ticks
         out[f"{cycle_ms:g}ms"] = {"cycle_ms": cycle_ms, "frames": len(msgs), "ticks": int(cpu.size),
-                                  "cpu_ms": stats_ms(cpu), "wall_ms": stats_ms(wall),
+                                  "cpu_ms": stats_ms(cpu), "process_cpu_ms": stats_ms(svc.tick_process_cpu),
+                                  "wall_ms": stats_ms(wall),
                                   "cpu_ms_without_report_ticks": stats_ms(cpu[~rep]),
                                   "report_tick_cpu_ms": [round(1e3 * c, 3) for c in cpu[rep]],
                                   "overruns": int((wall > 0.02).sum()), "reports": svc.reports,
@@ -203,21 +207,23 @@ from ecu.model import DrivetrainModel
 m = DrivetrainModel()
 e = Eskf(m)
 e.warm(0.01)
-cpu = []
+cpu, proc = [], []
 for i in range(5):
     e.set_model(m.with_learned(keq=m.keq * (1 + 1e-3 * (i + 1)), gear_ratio=m.gear_ratio,
                                inertia_isg=m.inertia_isg, inertia_ice=m.inertia_ice))
-    c = time.thread_time()
+    c, p = time.thread_time(), time.process_time()
     e.warm(0.01)
     cpu.append(time.thread_time() - c)
-print(json.dumps(sorted(cpu)[len(cpu) // 2]))
+    proc.append(time.process_time() - p)
+print(json.dumps([sorted(cpu)[len(cpu) // 2], sorted(proc)[len(proc) // 2]]))
 """
 
 
 def model_switch_cost() -> dict:
     """CPU of adopting a learned model in the ESKF (set_model + warm: scipy expm of every
     segment), which runs inside the report tick: with the BLAS threads numpy starts by
-    default, and with OPENBLAS_NUM_THREADS=1 (subprocesses, same code)."""
+    default, and with OPENBLAS_NUM_THREADS=1 (subprocesses, same code); the median of the
+    process's CPU (all threads: the BLAS workers' spinning counts) and of the calling thread's."""
     import json
     import os
     import subprocess
@@ -233,5 +239,7 @@ def model_switch_cost() -> dict:
             env["OPENBLAS_NUM_THREADS"] = threads
         res = subprocess.run([sys.executable, "-c", _SWITCH], cwd=ROOT, env=env, capture_output=True,
                              text=True, timeout=120)
-        out[label + "_ms"] = round(1e3 * json.loads(res.stdout), 3) if res.returncode == 0 else None
+        thread, process = json.loads(res.stdout) if res.returncode == 0 else (None, None)
+        out[label + "_ms"] = None if process is None else round(1e3 * process, 3)
+        out[label + "_thread_ms"] = None if thread is None else round(1e3 * thread, 3)
     return out

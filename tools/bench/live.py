@@ -70,6 +70,7 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
         keep = (t >= t_from) & (t <= t_to)
         return {"seconds": seconds, "timing": timing(t[keep], ids[keep]),
                 "ecu_args": list(ecu_args), "ecu_timing": ecu_ready.get("timing"),
+                "analysis_ms": [e.get("analysis_ms") for e in ecu.of_kind("report") if e.get("analysis_ms") is not None],
                 "ecu_warnings": [ln for ln in ecu.stderr_lines if ln.startswith("warning:")],
                 "ecu_rss_mb": rss, "ecu_stopped": {k: stopped.get(k) for k in
                                                    ("ticks", "overruns", "skipped_ticks", "tick_ms_p50", "tick_ms_p99",
@@ -181,3 +182,40 @@ def load_run(rates, seconds: float, udp_rates=()) -> dict:
 if __name__ == "__main__":      # python -m tools.bench.live SECONDS [ECU OPTIONS...]
     import sys
     print(json.dumps(timing_run(float(sys.argv[1]) if len(sys.argv) > 1 else 5.0, sys.argv[2:]), indent=1))
+
+
+def _spread(values) -> dict | None:
+    """min / median / max of the runs' figures (None ones left out)."""
+    v = sorted(x for x in values if x is not None)
+    return {"min": v[0], "median": float(np.median(v)), "max": v[-1], "runs": len(v)} if v else None
+
+
+def two_process_run(cycle_ms: float, seconds: float, ecu_args=()) -> dict:
+    """One live run, plant (at ``cycle_ms``) and ECU as two processes: the ECU's own tick
+    figures (its `stopped` line), its post-start analyses (the `report` lines) and the
+    listener's cyclic jitter."""
+    r = timing_run(seconds, ecu_args, ("--cycle-ms", f"{cycle_ms:g}"))
+    s = r["ecu_stopped"]
+    jitter = {name: (r["timing"].get(name) or {}).get("jitter_ms", {}).get("p99")
+              for name in ("EcuTorqueEstimate", "EcuStatus")}
+    return {"cycle_ms": cycle_ms, "seconds": seconds, "ticks": s.get("ticks"), "overruns": s.get("overruns"),
+            "tick_ms_p50": s.get("tick_ms_p50"), "tick_ms_p99": s.get("tick_ms_p99"),
+            "tick_ms_max": s.get("tick_ms_max"), "tick_cpu_ms_p99": s.get("tick_cpu_ms_p99"),
+            "reports": s.get("reports"), "analysis_ms_max": max(r["analysis_ms"], default=None),
+            "analysis_ms": r["analysis_ms"], "jitter_ms_p99": jitter, "sched_fifo": (r.get("ecu_timing") or {}).get("sched_fifo")}
+
+
+LIVE_FIGURES = ("tick_ms_p50", "tick_ms_p99", "tick_ms_max", "tick_cpu_ms_p99", "overruns", "analysis_ms_max")
+
+
+def two_process_figures(cycles_ms=(10.0, 1.0), seconds: float = 15.0, repeat: int = 3, ecu_args=()) -> dict:
+    """``repeat`` two-process runs per input cycle; per figure min / median / max over the runs."""
+    out = {}
+    for cycle_ms in cycles_ms:
+        runs = [two_process_run(cycle_ms, seconds, ecu_args) for _ in range(repeat)]
+        spread = {k: _spread([run[k] for run in runs]) for k in LIVE_FIGURES}
+        for name in ("EcuTorqueEstimate", "EcuStatus"):
+            spread[f"{name}_jitter_ms_p99"] = _spread([run["jitter_ms_p99"][name] for run in runs])
+        out[f"{cycle_ms:g}ms"] = {"cycle_ms": cycle_ms, "seconds": seconds, "repeat": repeat,
+                                  "ecu_args": list(ecu_args), "spread": spread, "runs": runs}
+    return out

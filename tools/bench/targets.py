@@ -27,6 +27,21 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         # quick: one start, a few hundred ticks: the p99 is one of the worst few ticks
         add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input", v, v is not None and v <= lim,
             small_run_judges=False)
+    # live, plant and ECU as two processes (issue 19): every run must meet it, so the worst of the
+    # runs is judged; a quick run (one 5 s run, a few hundred ticks, one start) cannot judge a p99
+    for cyc, lim in (("10ms", 0.5), ("1ms", 2.0)):
+        v = get(r, "live", cyc, "spread", "tick_ms_p99", "max")
+        add(f"live tick wall p99 <= {lim:g} ms at {cyc} input (worst of the runs)", v, v is not None and v <= lim,
+            small_run_judges=False)
+    v = get(r, "live", "1ms", "spread", "overruns", "max")
+    runs = get(r, "live", "1ms", "runs") or []
+    starts = sum(run.get("reports") or 0 for run in runs)
+    add("live: 0 overruns over >= 10 starts at 1ms input", None if not runs else sum(run.get("overruns") or 0 for run in runs),
+        v == 0 and starts >= 10, f"{starts} starts reported in {len(runs)} runs" if runs else "",
+        small_run_judges=False)
+    v = get(r, "live", "1ms", "spread", "analysis_ms_max", "max")
+    add("live post-start analysis <= 10 ms at 1ms input (longest of all runs)", v, v is not None and v <= 10,
+        small_run_judges=False)
     v = get(r, "ecu", "analysis", "p50")
     add("post-start analysis <= 20 ms (median of repeats; max in the table)", v, v is not None and v <= 20)
     v = get(r, "bus", "ecu_rss_mb")
@@ -77,7 +92,8 @@ def targets(r: dict, cfg: dict) -> list[dict]:
     wall = get(r, "store", "write_wall_ms", "p99")
     add("store write CPU p99 <= 2 ms at 100,000 history rows (as the ECU writes)", v,
         v is not None and v <= 2.0 and rows is not None and rows >= 100_000,
-        f"wall p99 {wall} ms" if wall is not None else "")
+        f"wall p99 {wall} ms" if wall is not None else "",
+        small_run_judges=False)     # quick: 200 writes, the p99 is the second worst
     v, n = get(r, "memory", "growth_mb"), get(r, "memory", "starts")
     # quick: 40 starts cannot show a growth of a few hundred bytes per start
     add("ECU peak RSS flat: after 1,000 starts within 2 MB of after 10", v, v is not None and v <= 2.0,

@@ -1,0 +1,65 @@
+"""What a bench figure was measured on: the machine, the software, the commit and the command,
+written into the JSON (``meta.machine``) and above the README's table."""
+from __future__ import annotations
+
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def cpu_model(cpuinfo: str) -> str | None:
+    """The first 'model name' of /proc/cpuinfo's text (None when it has none, e.g. on ARM)."""
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("model name", "Model", "Hardware") and value.strip():
+            return " ".join(value.split())
+    return None
+
+
+def _read(path: str) -> str:
+    try:
+        return Path(path).read_text(errors="replace")
+    except OSError:
+        return ""
+
+
+def _version(module: str) -> str | None:
+    try:
+        from importlib.metadata import version
+        return version(module)
+    except Exception:  # noqa: BLE001 - not installed: no version
+        return None
+
+
+def git_commit(root: Path = ROOT) -> dict | None:
+    """HEAD's commit and whether the working tree has changes (None outside a git checkout)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, timeout=10)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10)
+        return {"commit": head.stdout.strip(), "dirty": bool(dirty.stdout.strip())}
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def describe(argv: list[str]) -> dict:
+    """The machine block: CPU model, logical cores (and those this process may use), memory,
+    kernel, Python, numpy, scipy and python-can versions, the git commit, the command line."""
+    mem = next((line.split()[1] for line in _read("/proc/meminfo").splitlines() if line.startswith("MemTotal:")), None)
+    try:
+        usable = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        usable = None
+    return {"cpu_model": cpu_model(_read("/proc/cpuinfo")) or platform.processor() or None,
+            "logical_cores": os.cpu_count(), "usable_cores": usable,
+            "memory_gb": round(int(mem) / 2 ** 20, 1) if mem else None,
+            "kernel": platform.release(), "arch": platform.machine(),
+            "python": platform.python_version(), "numpy": _version("numpy"), "scipy": _version("scipy"),
+            "python_can": _version("python-can"), "git": git_commit(),
+            "command": " ".join(["python -m tools.bench", *argv]), "executable": sys.executable}
