@@ -12,7 +12,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis", "store", "memory")
+SECTIONS = ("plant", "ecu", "bus", "live", "load", "flood", "decode", "analysis", "store", "memory")
 
 
 @pytest.mark.slow
@@ -29,17 +29,30 @@ def test_quick_bench_emits_json(tmp_path):
     assert {"ticks", "analysis", "cwt", "filler_capacity", "model_switch", "secoc"} <= set(res["ecu"])
     assert "verify_us_per_frame" in res["ecu"]["secoc"] or "skipped" in res["ecu"]["secoc"]
     assert {"20ms", "10ms", "1ms"} <= set(res["ecu"]["ticks"])
+    assert all({"cpu_ms", "process_cpu_ms", "wall_ms"} <= set(t) for t in res["ecu"]["ticks"].values())
+    assert {"default_blas_threads_ms", "default_blas_threads_thread_ms"} <= set(res["ecu"]["model_switch"])
+    meta = res["meta"]          # what the figures were measured on
+    assert len(meta["load_avg_start"]) == 3 and len(meta["load_avg_end"]) == 3
+    machine = meta["machine"]
+    assert machine["logical_cores"] >= 1 and machine["python"] == ".".join(map(str, sys.version_info[:3]))
+    assert machine["numpy"] and machine["python_can"] and machine["command"].endswith("--json " + str(out))
+    assert machine["git"] is None or len(machine["git"]["commit"]) == 40
+    assert {"cpu_model", "kernel", "scipy"} <= set(machine)
     assert {"tools_decode", "logreader_script", "cantools_cli", "identical_csv", "speedup_cpu",
             "fixed_costs", "breakdown"} <= set(res["decode"])
     assert res["decode"]["identical_csv"]["same"] is True
     assert "x_realtime" in res["plant"] and "s_per_start" in res["analysis"]
     assert res["store"]["rows"] == 100_000 and {"p50", "p99", "max"} <= set(res["store"]["write_wall_ms"])
     if res["meta"]["multicast"]:
-        assert {"timing", "startup", "ecu_rss_mb"} <= set(res["bus"])
+        assert {"timing", "startup", "ecu_rss_mb", "default_scheduler", "ecu_timing"} <= set(res["bus"])
+        assert {"10ms", "1ms"} <= set(res["live"])
+        for x in res["live"].values():
+            assert x["repeat"] == 1 and len(x["runs"]) == 1
+            assert {"tick_ms_p99", "overruns", "analysis_ms_max", "EcuTorqueEstimate_jitter_ms_p99"} <= set(x["spread"])
         assert {"ecu", "udp", "ecu_max_ok_rate"} <= set(res["load"])
         assert {"overruns_not_starved", "plant_starts", "reports", "learned", "shed"} <= set(res["flood"])
     else:
-        assert "skipped" in res["bus"] and "skipped" in res["load"] and "skipped" in res["flood"]
+        assert all("skipped" in res[k] for k in ("bus", "live", "load", "flood"))
     assert all({"target", "figure", "met"} <= set(t) for t in res["targets"])
 
 
@@ -60,3 +73,56 @@ def test_a_quick_run_does_not_judge_what_its_size_cannot():
         assert quick[key]["figure"] == full[key]["figure"] and target_status(full[key]) == "NOT MET"
     assert target_status(quick[analysis]) == "NOT MET"           # a small run judges this one
     assert all(target_status(t) == "not measured" for t in quick.values() if t["figure"] is None)
+
+
+def test_a_quick_run_marks_the_live_p99_targets_n_a():
+    live = {"1ms": {"spread": {"tick_ms_p99": {"max": 3.1}, "overruns": {"max": 1}, "analysis_ms_max": {"max": 12.0}},
+                    "runs": [{"reports": 1, "overruns": 1}]}}
+    for mode, word in (("quick", "n/a (quick run)"), ("default", "NOT MET")):
+        rows = [t for t in targets_of({"live": live, "meta": {"mode": mode}}) if t["target"].startswith("live")
+                and "1ms" in t["target"]]
+        assert len(rows) == 3 and {status(t) for t in rows} == {word}
+
+
+def targets_of(results):
+    from tools.bench.targets import targets
+    return targets(results, {})
+
+
+def status(t):
+    from tools.bench.targets import target_status
+    return target_status(t)
+
+
+def test_the_readme_block_is_rewritten_between_its_markers_only():
+    from tools.bench.readme import BEGIN, END, ReadmeError, block, rewrite
+    meta = {"started": "2026-01-01 00:00:00", "load_avg_start": (1.0, 0.5, 0.25), "load_avg_end": (2.0, 1.0, 0.5),
+            "machine": {"command": "python -m tools.bench --readme", "cpu_model": "Some CPU", "logical_cores": 2,
+                        "python": "3.11.7", "numpy": "2.0", "python_can": "4.6.1",
+                        "git": {"commit": "0123456789abcdef" * 2 + "01234567", "dirty": False}}}
+    text = f"# title\nbefore\n{BEGIN}\nold table\n{END}\nafter\n"
+    new = rewrite(text, block("section  metric  value\nrow", meta))
+    assert new.startswith("# title\nbefore\n" + BEGIN) and new.endswith(END + "\nafter\n")
+    inside = new[new.index(BEGIN) + len(BEGIN):new.index(END)]
+    assert "old table" not in inside and "`python -m tools.bench --readme`" in inside
+    assert "commit 0123456789ab" in inside and "Some CPU, 2 logical cores" in inside and "1.00 0.50 0.25" in inside
+    assert rewrite(new, block("section  metric  value\nrow", meta)) == new          # idempotent
+    with pytest.raises(ReadmeError):
+        rewrite("# no markers\n", "x")
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert readme.count(BEGIN) == 1 and readme.count(END) == 1            # the README holds its block
+
+
+def test_readme_without_markers_is_refused_before_the_run(tmp_path):
+    path = tmp_path / "README.md"
+    path.write_text("# no markers here\n")
+    r = subprocess.run([sys.executable, "-m", "tools.bench", "--readme", str(path)], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--readme" in r.stderr and "Traceback" not in r.stderr
+    assert path.read_text() == "# no markers here\n"
+
+
+def test_cpu_model_from_cpuinfo():
+    from tools.bench.machine import cpu_model
+    assert cpu_model("processor\t: 0\nmodel name\t: AMD  EPYC 7B13\nflags\t: x\n") == "AMD EPYC 7B13"
+    assert cpu_model("processor\t: 0\nBogoMIPS\t: 50.00\n") is None
