@@ -62,11 +62,11 @@ def test_a_quick_run_does_not_judge_what_its_size_cannot():
     from tools.bench.targets import target_status, targets
     results = {"decode": {"speedup_cpu": 1.03, "frames": 20_000},
                "ecu": {"ticks": {"10ms": {"cpu_ms": {"p99": 1.5}}}, "analysis": {"p50": 30.0}}}
-    by = lambda rows: {t["target"].split(" ")[0] + t["target"][-12:]: t for t in rows}
+    by = lambda rows: {t["target"]: t for t in rows}
     quick = by(targets({**results, "meta": {"mode": "quick"}}, {}))
     full = by(targets({**results, "meta": {"mode": "default"}}, {}))
     decode = next(k for k in quick if k.startswith("tools.decode"))
-    tick = next(k for k in quick if k.startswith("ECU") and "10ms" in k)
+    tick = next(k for k in quick if k.startswith("ECU tick CPU") and "10ms" in k)
     analysis = next(k for k in quick if k.startswith("post-start"))
     for key in (decode, tick):
         assert quick[key]["met"] is None and target_status(quick[key]) == "n/a (quick run)"

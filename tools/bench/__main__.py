@@ -72,6 +72,8 @@ def run_ecu(cfg, tmp):
     from tools.bench import ecu as bench_ecu
     captured = []
     out = {"ticks": bench_ecu.tick_costs(starts=cfg["tick_starts"], capture=captured)}
+    runs = [out["ticks"]] + [bench_ecu.tick_costs(starts=cfg["tick_starts"]) for _ in range(cfg["repeat"] - 1)]
+    out["ticks_repeats"] = bench_ecu.tick_spread(runs)
     out["analysis"] = bench_ecu.analysis_times(captured, cfg["analysis_repeat"])
     out["cwt"] = bench_ecu.cwt_comparison(captured, cfg["cwt_repeat"])
     out["filler_capacity"] = bench_ecu.filler_capacity()
@@ -173,6 +175,10 @@ def table(r: dict, cfg: dict) -> str:
         row("ecu", f"tick wall p50/p99/max, {cyc} input; ticks over 20 ms", _stats(t["wall_ms"]) + f"; {t['overruns']}")
         row("ecu", f"  without the {len(t['report_tick_cpu_ms'])} report ticks: CPU p50/p99/max; report ticks",
             _stats(t["cpu_ms_without_report_ticks"]) + "; " + ", ".join(f"{c:.1f}" for c in t["report_tick_cpu_ms"]) + " ms")
+    for cyc, t in (e.get("ticks_repeats") or {}).items():
+        mmm = lambda d: " / ".join(_f(d[q], "", 3) for q in ("min", "median", "max")) + " ms"
+        row("ecu", f"tick p99 at {cyc} input, min / median / max of {t['runs']} runs: thread CPU; process CPU; wall",
+            f"{mmm(t['cpu_ms_p99'])}; {mmm(t['process_cpu_ms_p99'])}; {mmm(t['wall_ms_p99'])}")
     a = e.get("analysis") or {}
     if "p50" in a:
         row("ecu", f"post-start analysis ({a['samples']} samples at {a['rate_hz']:g} Hz) p50/p99/max", _stats(a))

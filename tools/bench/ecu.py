@@ -107,6 +107,19 @@ def tick_costs(cycles_ms=(20.0, 10.0, 1.0), starts: int = 2, capture=None) -> di
     return out
 
 
+def tick_spread(runs: list[dict]) -> dict:
+    """Per input cycle, min / median / max over repeated tick_costs runs of each run's p99
+    (thread CPU, process CPU, wall)."""
+    out = {}
+    for cyc in runs[0]:
+        spread = {"runs": len(runs)}
+        for key in ("cpu_ms", "process_cpu_ms", "wall_ms"):
+            v = sorted(run[cyc][key]["p99"] for run in runs)
+            spread[key + "_p99"] = {"min": v[0], "median": round(float(np.median(v)), 4), "max": v[-1]}
+        out[cyc] = spread
+    return out
+
+
 def filler_capacity(n: int = 20000) -> dict:
     """CPU per received frame on an unrelated ID (fake bus: recv + validation), and the input
     rate at which it would fill a 20 ms tick next to the plant's own cost (10 ms input)."""

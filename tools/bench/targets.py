@@ -23,9 +23,11 @@ def targets(r: dict, cfg: dict) -> list[dict]:
                     **({"note": note} if note else {}), **({"na": "quick run"} if na else {})})
 
     for cyc, lim in (("10ms", 1.0), ("1ms", 2.0)):
-        v = get(r, "ecu", "ticks", cyc, "cpu_ms", "p99")
+        # repeated runs (--repeat): the worst run's p99 is judged; one run: its p99
+        v = get(r, "ecu", "ticks_repeats", cyc, "process_cpu_ms_p99", "max")
+        v = v if v is not None else get(r, "ecu", "ticks", cyc, "cpu_ms", "p99")
         # quick: one start, a few hundred ticks: the p99 is one of the worst few ticks
-        add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input", v, v is not None and v <= lim,
+        add(f"ECU tick CPU p99 <= {lim:g} ms at {cyc} input (process CPU, worst of the runs)", v, v is not None and v <= lim,
             small_run_judges=False)
     # live, plant and ECU as two processes (issue 19): every run must meet it, so the worst of the
     # runs is judged; a quick run (one 5 s run, a few hundred ticks, one start) cannot judge a p99
