@@ -21,10 +21,11 @@ TIMER_SLACK_NS = 1
 # first touched instead of populating every mapping at once (that took the ECU's VmHWM from
 # 66 to 425 MB: the reserved heap and stacks)
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
-# the coarse sleep ends this long before the deadline, the rest is spun on the clock: the
-# wake-up latency of a sleeping process on a loaded shared 2-core machine (tuning knob:
-# 60 s runs of tools.bench.live at load average 2-4 had the p99 wake-up 0.3-0.9 ms late,
-# 1 ms covers it; the spin costs at most this much CPU per send)
+# the coarse sleep ends this long before the deadline, the rest is spun on the clock (tuning
+# knob: in 60 s runs of tools.bench.live on the shared 2-core machine at load average 1-2 the
+# ECU under SCHED_FIFO woke p99 0.18 ms, at most 0.48 ms after its deadline, so 1 ms covers it;
+# under the default scheduler it woke p99 1.5-4 ms late, which no spin of this size covers;
+# the spin costs at most this much CPU per send)
 SPIN_S = 0.001
 
 
