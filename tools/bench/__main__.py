@@ -212,7 +212,8 @@ def table(r: dict, cfg: dict) -> str:
     for name, t in (b.get("timing") or {}).items():
         row("bus", f"{name} period p50/p99/max (nominal {t['nominal_ms']:g} ms)", _stats(t["period_ms"]))
         row("bus", f"{name} jitter p50/p99/max; drift", _stats(t["jitter_ms"]) +
-            f"; {t['drift_ms_per_10min']:+.2f} +-{t['drift_2sigma_ms_per_10min']:.2f} ms/10 min; {t['missing']} missing")
+            f"; {t['drift_ms_per_10min']:+.2f} +-{t['drift_2sigma_ms_per_10min']:.2f} ms/10 min; {t['missing']} missing"
+            + (f"; {t['periods_off_over_0_5ms']} of {t['periods']} periods off by > 0.5 ms" if "periods" in t else ""))
     if b.get("timing"):
         row("bus", "anchor", ANCHOR)
         s = b.get("ecu_stopped") or {}

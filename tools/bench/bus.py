@@ -131,6 +131,7 @@ def timing(t: np.ndarray, ids: np.ndarray) -> dict:
             "nominal_ms": nominal * 1e3, "frames": int(a.size), "missing": int(k[-1] + 1 - a.size),
             "period_ms": {q: round(1e3 * pct(period, v), 3) for q, v in (("p50", .5), ("p99", .99), ("max", 1.))},
             "jitter_ms": {q: round(1e3 * pct(jitter, v), 3) for q, v in (("p50", .5), ("p99", .99), ("max", 1.))},
+            "periods": int(period.size), "periods_off_over_0_5ms": int((jitter > 0.0005).sum()),
             "span_s": round(float(a[-1] - a[0]), 2), "drift_ppm": round(1e6 * slope, 2),
             "drift_ms_per_10min": round(600e3 * slope, 3), "drift_2sigma_ms_per_10min": round(1200e3 * err, 3)}
     return out
