@@ -14,7 +14,9 @@ Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumula
    (needs the engine at rest again) when a stream restarts after a longer silence (a sample
    with `resync`);
 4. at deadline + SEND_OFFSET_S, send EcuTorqueEstimate (every tick) and EcuStatus (every
-   100 ms), so that their send times do not move with the work steps 1-3 found; then a start
+   100 ms), so that their send times do not move with the work steps 1-3 found (encoded before
+   the wait; the wait sleeps, then spins its last SPIN_S, ecu.realtime; the garbage collector
+   runs right after these sends and nowhere else); then a start
    that ended in this tick is analysed and its result frames sent (the pipeline defers the
    analysis to here, EcuPipeline.complete_analysis), each written to the store (when there is
    one) before its frames are sent; a start's begin or abort found in steps 1-3 is written
