@@ -39,8 +39,9 @@ from pathlib import Path
 
 from tools.bench.targets import get, target_status, targets
 
-SECTIONS = ("plant", "ecu", "bus", "load", "flood", "decode", "analysis", "store", "memory", "fleet")
+SECTIONS = ("plant", "ecu", "bus", "live", "load", "flood", "decode", "analysis", "store", "memory", "fleet")
 LOAD_RATES = (2000, 4000, 7400, 8750, 12000, 16000, 24000, 32000, 48000)
+README = Path(__file__).resolve().parents[2] / "README.md"
 ANCHOR = ("python-can users report 10 ms frames at 17 ms and 20 ms frames jittering to "
           "15-38 ms (python-can issues 1176, 1262)")
 
@@ -59,7 +60,10 @@ def _config(args) -> dict:
             "memory_starts": 40 if quick else 1000,
             "flood_rate": 10000.0, "flood_starts": 1 if quick else 3,
             "fleet": dict(sizes=(2, 4, 8), throughput_logs=4, base=2, repeats=1) if quick else
-                     dict(sizes=(10, 100, 1000), throughput_logs=100, base=8, repeats=2)}
+                     dict(sizes=(10, 100, 1000), throughput_logs=100, base=8, repeats=2),
+            # live: a run holds a start (crank at 0.2 s, analysed ~3.5 s later) from 5 s on
+            "repeat": args.repeat if args.repeat is not None else 1 if quick else 3,
+            "live_seconds": 5.0 if quick else 15.0}
 
 
 # --------------------------------------------------------------------------- sections
@@ -72,6 +76,8 @@ def run_ecu(cfg, tmp):
     from tools.bench import ecu as bench_ecu
     captured = []
     out = {"ticks": bench_ecu.tick_costs(starts=cfg["tick_starts"], capture=captured)}
+    runs = [out["ticks"]] + [bench_ecu.tick_costs(starts=cfg["tick_starts"]) for _ in range(cfg["repeat"] - 1)]
+    out["ticks_repeats"] = bench_ecu.tick_spread(runs)
     out["analysis"] = bench_ecu.analysis_times(captured, cfg["analysis_repeat"])
     out["cwt"] = bench_ecu.cwt_comparison(captured, cfg["cwt_repeat"])
     out["filler_capacity"] = bench_ecu.filler_capacity()
@@ -81,9 +87,23 @@ def run_ecu(cfg, tmp):
     return out
 
 
+# the bus section's ECU runs under SCHED_FIFO at this priority (where the OS refuses, the ECU
+# says so and the figures are the default scheduler's: ecu_timing.sched_fifo is then null)
+ECU_REALTIME_ARGS = ("--sched-fifo", "50")
+
+
 def run_bus(cfg, tmp):
+    """The ECU as deployed for real time (ECU_REALTIME_ARGS), then a shorter run under the
+    default scheduler beside it (what the OS alone gives on this machine)."""
     from tools.bench.live import timing_run
-    return timing_run(cfg["bus_seconds"])
+    out = timing_run(cfg["bus_seconds"], ECU_REALTIME_ARGS)
+    out["default_scheduler"] = timing_run(min(cfg["bus_seconds"], 60.0))
+    return out
+
+
+def run_live(cfg, tmp):
+    from tools.bench.live import two_process_figures
+    return two_process_figures((10.0, 1.0), cfg["live_seconds"], cfg["repeat"], ECU_REALTIME_ARGS)
 
 
 def run_load(cfg, tmp):
@@ -122,7 +142,7 @@ def run_fleet(cfg, tmp):
     return fleet_scaling(tmp / "fleet", **cfg["fleet"])
 
 
-NEEDS_BUS = {"bus", "load", "flood"}
+NEEDS_BUS = {"bus", "live", "load", "flood"}
 
 
 # ------------------------------------------------------------------------------ table
@@ -147,7 +167,9 @@ def table(r: dict, cfg: dict) -> str:
         rows.append((section, metric, value))
 
     m = r.get("meta", {})
-    row("machine", f"{m.get('cpus')} CPUs, python {m.get('python')}; load average at start / end",
+    mach = m.get("machine") or {}
+    row("machine", f"{mach.get('cpu_model')}, {m.get('cpus')} logical cores, python {m.get('python')}, "
+        f"numpy {mach.get('numpy')}; load average at start / end",
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_start', ()))} / "
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_end', ()))}")
 
@@ -156,10 +178,16 @@ def table(r: dict, cfg: dict) -> str:
             row(key, "(not measured)", res.get("skipped") or "error: " + res["error"])
     e = r.get("ecu", {})
     for cyc, t in (e.get("ticks") or {}).items():
-        row("ecu", f"tick CPU p50/p99/max, {cyc} input ({t['frames']} frames, {t['ticks']} ticks)", _stats(t["cpu_ms"]))
+        row("ecu", f"tick CPU p50/p99/max, {cyc} input ({t['frames']} frames, {t['ticks']} ticks): thread", _stats(t["cpu_ms"]))
+        if t.get("process_cpu_ms"):
+            row("ecu", f"  the same ticks: process CPU (all threads) p50/p99/max", _stats(t["process_cpu_ms"]))
         row("ecu", f"tick wall p50/p99/max, {cyc} input; ticks over 20 ms", _stats(t["wall_ms"]) + f"; {t['overruns']}")
         row("ecu", f"  without the {len(t['report_tick_cpu_ms'])} report ticks: CPU p50/p99/max; report ticks",
             _stats(t["cpu_ms_without_report_ticks"]) + "; " + ", ".join(f"{c:.1f}" for c in t["report_tick_cpu_ms"]) + " ms")
+    for cyc, t in (e.get("ticks_repeats") or {}).items():
+        mmm = lambda d: " / ".join(_f(d[q], "", 3) for q in ("min", "median", "max")) + " ms"
+        row("ecu", f"tick p99 at {cyc} input, min / median / max of {t['runs']} runs: thread CPU; process CPU; wall",
+            f"{mmm(t['cpu_ms_p99'])}; {mmm(t['process_cpu_ms_p99'])}; {mmm(t['wall_ms_p99'])}")
     a = e.get("analysis") or {}
     if "p50" in a:
         row("ecu", f"post-start analysis ({a['samples']} samples at {a['rate_hz']:g} Hz) p50/p99/max", _stats(a))
@@ -173,7 +201,9 @@ def table(r: dict, cfg: dict) -> str:
     ms = e.get("model_switch") or {}
     if ms:
         row("ecu", "ESKF adopts learned model (report tick): default BLAS threads vs OPENBLAS_NUM_THREADS=1",
-            f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} CPU")
+            f"{_f(ms.get('default_blas_threads_ms'), ' ms', 3)} vs {_f(ms.get('openblas_1_thread_ms'), ' ms', 3)} "
+            f"process CPU (all threads); calling thread only {_f(ms.get('default_blas_threads_thread_ms'), '', 3)} "
+            f"vs {_f(ms.get('openblas_1_thread_thread_ms'), ' ms', 3)}")
     sc = e.get("secoc") or {}
     if "skipped" in sc:
         row("ecu", "SecOC (--fd --auth) cost per frame", "not measured: " + sc["skipped"])
@@ -183,19 +213,55 @@ def table(r: dict, cfg: dict) -> str:
         row("ecu", f"ECU input path (accept + pairing, {sc['input_path_frames']} plant frames): plain / SecOC",
             f"{sc['ecu_input_us_per_frame_plain']} / {sc['ecu_input_us_per_frame_secoc']} us per frame")
     b = r.get("bus", {})
+    if b.get("timing"):
+        et = b.get("ecu_timing") or {}
+        row("bus", f"ECU {' '.join(b.get('ecu_args') or [])} for {_f(b.get('seconds'), ' s', 0)}: scheduler",
+            (f"SCHED_FIFO {et['sched_fifo']}" if et.get("sched_fifo") else "default (SCHED_FIFO refused: "
+             + "; ".join(b.get("ecu_warnings") or ["?"]) + ")") + f", send-point spin {et.get('spin_ms')} ms, gc {et.get('gc')}")
     for name, t in (b.get("timing") or {}).items():
         row("bus", f"{name} period p50/p99/max (nominal {t['nominal_ms']:g} ms)", _stats(t["period_ms"]))
         row("bus", f"{name} jitter p50/p99/max; drift", _stats(t["jitter_ms"]) +
-            f"; {t['drift_ms_per_10min']:+.2f} +-{t['drift_2sigma_ms_per_10min']:.2f} ms/10 min; {t['missing']} missing")
+            f"; {t['drift_ms_per_10min']:+.2f} +-{t['drift_2sigma_ms_per_10min']:.2f} ms/10 min; {t['missing']} missing"
+            + (f"; {t['periods_off_over_0_5ms']} of {t['periods']} periods off by > 0.5 ms" if "periods" in t else ""))
     if b.get("timing"):
         row("bus", "anchor", ANCHOR)
         s = b.get("ecu_stopped") or {}
         row("bus", "live ECU ticks / overruns / tick wall p99 / max",
             f"{s.get('ticks')} / {s.get('overruns')} / {_f(s.get('tick_ms_p99'), ' ms')} / {_f(s.get('tick_ms_max'), ' ms')}")
+        row("bus", "ECU's own view: wake-up after deadline p99 / max; send after send point p99 / max",
+            f"{_f(s.get('wake_late_ms_p99'), '', 3)} / {_f(s.get('wake_late_ms_max'), ' ms', 3)}; "
+            f"{_f(s.get('send_late_ms_p99'), '', 3)} / {_f(s.get('send_late_ms_max'), ' ms', 3)}")
+        d = b.get("default_scheduler") or {}
+        for name in ("EcuTorqueEstimate", "EcuStatus"):
+            t = (d.get("timing") or {}).get(name)
+            if t:
+                row("bus", f"  beside it, the default scheduler ({_f(d.get('seconds'), ' s', 0)}): {name} jitter p50/p99/max",
+                    _stats(t["jitter_ms"]))
+        ds = d.get("ecu_stopped") or {}
+        if ds:
+            row("bus", "  default scheduler: wake-up after deadline p99 / max; send after send point p99 / max",
+                f"{_f(ds.get('wake_late_ms_p99'), '', 3)} / {_f(ds.get('wake_late_ms_max'), ' ms', 3)}; "
+                f"{_f(ds.get('send_late_ms_p99'), '', 3)} / {_f(ds.get('send_late_ms_max'), ' ms', 3)}")
         row("bus", "ECU peak RSS (VmHWM)", _f(b.get("ecu_rss_mb"), " MB"))
         st = b.get("startup") or {}
         row("startup", "ECU spawn -> ready line / first frame", f"{_f(st.get('ecu_ready_s'), ' s', 3)} / {_f(st.get('ecu_first_frame_s'), ' s', 3)}")
         row("startup", "plant spawn -> ready line / first frame", f"{_f(st.get('plant_ready_s'), ' s', 3)} / {_f(st.get('plant_first_frame_s'), ' s', 3)}")
+    lv = r.get("live", {})
+    for cyc, x in lv.items() if isinstance(lv, dict) and "skipped" not in lv and "error" not in lv else ():
+        sp, n = x["spread"], x["repeat"]
+        mmm = lambda k, unit=" ms": "-" if not sp.get(k) else \
+            " / ".join(_f(sp[k][q], "", 3) for q in ("min", "median", "max")) + unit
+        inproc = get(r, "ecu", "ticks", cyc, "wall_ms")
+        label = f"{cyc} input, plant + ECU {' '.join(x['ecu_args'])} as two processes, {n} x {x['seconds']:g} s"
+        row("live", f"{label}: min / median / max over the runs of", "")
+        row("live", "  tick wall p50", mmm("tick_ms_p50") + (f"  (in-process {_f(inproc['p50'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick wall p99", mmm("tick_ms_p99") + (f"  (in-process {_f(inproc['p99'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick wall max", mmm("tick_ms_max") + (f"  (in-process {_f(inproc['max'], ' ms', 3)})" if inproc else ""))
+        row("live", "  tick CPU p99 (ECU thread)", mmm("tick_cpu_ms_p99"))
+        row("live", "  overruns", mmm("overruns", ""))
+        row("live", "  post-start analysis, the run's longest", mmm("analysis_ms_max"))
+        for name in ("EcuTorqueEstimate", "EcuStatus"):
+            row("live", f"  {name} jitter p99", mmm(f"{name}_jitter_ms_p99"))
     ld = r.get("load", {})
     for s in ld.get("ecu") or []:
         again = s.get("first_try")
@@ -278,10 +344,12 @@ def table(r: dict, cfg: dict) -> str:
 
 # -------------------------------------------------------------------------------- main
 def _meta(args, cfg) -> dict:
-    return {"command": "python -m tools.bench " + " ".join(sys.argv[1:] if args._argv is None else args._argv),
+    from tools.bench.machine import describe
+    argv = sys.argv[1:] if args._argv is None else list(args._argv)
+    return {"command": " ".join(["python -m tools.bench", *argv]),
             "mode": "quick" if args.quick else "long" if args.long else "default", "config": cfg,
-            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": platform.machine(),
-            "load_avg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "python": platform.python_version(), "cpus": os.cpu_count(), "machine": describe(argv),
+            "load_avg_start": os.getloadavg(), "started": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
             "multicast": _bus_ok()}
 
 
@@ -298,7 +366,12 @@ def parse_args(argv=None):
     p.add_argument("--frames", type=int, metavar="N", help="frames of the decode log (default 1,000,000)")
     p.add_argument("--seconds", type=float, metavar="S", help="bus timing run length (default 15, --long 600)")
     p.add_argument("--only", metavar="SECTION,...", help="comma-separated subset of: " + ",".join(SECTIONS))
-    p.add_argument("--json", metavar="PATH", help="write all figures as JSON")
+    p.add_argument("--repeat", type=int, metavar="N", help="live two-process runs per input cycle: min / median / "
+                   "max over N (default 3, --quick 1)")
+    p.add_argument("--json", metavar="PATH", help="write all figures as JSON (with the machine's description)")
+    p.add_argument("--readme", nargs="?", const=str(README), metavar="PATH",
+                   help="rewrite the table between the bench-table markers of the README (default: the "
+                        "repository's README.md) with this run's table, its command and machine")
     p.add_argument("--keep", metavar="DIR", help="keep the generated logs and outputs in DIR")
     args = p.parse_args(argv)
     args._argv = argv
@@ -306,6 +379,14 @@ def parse_args(argv=None):
     bad = [s for s in only if s not in SECTIONS]
     if bad or (args.frames is not None and args.frames < 100) or (args.seconds is not None and args.seconds < 1):
         p.error(f"bad --only {bad}" if bad else "--frames must be >= 100 and --seconds >= 1")
+    if args.repeat is not None and not 1 <= args.repeat <= 100:
+        p.error("--repeat must be between 1 and 100")
+    if args.readme is not None:      # before the run: a README without the markers fails in a second
+        from tools.bench.readme import ReadmeError, rewrite
+        try:
+            rewrite(Path(args.readme).read_text(encoding="utf-8"), "")
+        except (OSError, ReadmeError) as exc:
+            p.error(f"--readme {args.readme}: {exc}")
     args.sections = only
     return args
 
@@ -316,7 +397,8 @@ def main(argv=None) -> int:
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_"))
     tmp.mkdir(parents=True, exist_ok=True)
     results = {"meta": _meta(args, cfg)}
-    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "load": run_load, "flood": run_flood,
+    runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "live": run_live, "load": run_load,
+               "flood": run_flood,
                "decode": run_decode, "analysis": run_analysis, "store": run_store,
                "memory": run_memory, "fleet": run_fleet}
     try:
@@ -341,9 +423,15 @@ def main(argv=None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
     results["meta"]["load_avg_end"] = os.getloadavg()
     results["targets"] = targets(results, cfg)
-    print(table(results, cfg))
+    text = table(results, cfg)
+    print(text)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=str))
+    if args.readme is not None:
+        from tools.bench.readme import block, rewrite
+        path = Path(args.readme)
+        path.write_text(rewrite(path.read_text(encoding="utf-8"), block(text, results["meta"])), encoding="utf-8")
+        print(f"bench: table written into {path}", file=sys.stderr)
     return 0
 
 
