@@ -26,7 +26,9 @@ def test_quick_bench_emits_json(tmp_path):
     assert {"meta", "targets", *SECTIONS} <= set(res)
     for name in SECTIONS:
         assert "error" not in res[name], (name, res[name].get("traceback"))
-    assert {"ticks", "analysis", "cwt", "filler_capacity", "model_switch", "secoc"} <= set(res["ecu"])
+    assert {"ticks", "analysis", "cwt", "filler_capacity", "wake_penalty", "model_switch", "secoc"} <= set(res["ecu"])
+    wake = res["ecu"]["wake_penalty"]
+    assert wake["after_sleep_ms"]["n"] == wake["back_to_back_ms"]["n"] == wake["ticks"] > 0
     assert "verify_us_per_frame" in res["ecu"]["secoc"] or "skipped" in res["ecu"]["secoc"]
     assert {"20ms", "10ms", "1ms"} <= set(res["ecu"]["ticks"])
     assert all({"cpu_ms", "process_cpu_ms", "wall_ms"} <= set(t) for t in res["ecu"]["ticks"].values())

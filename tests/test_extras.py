@@ -128,7 +128,7 @@ def test_parquet_without_pyarrow_is_one_error_line(tmp_path):
 
 
 def test_the_test_install_has_the_extras():
-    """make test installs .[test,mf4,parquet,auth] (Makefile), so CI runs the tests above and
-    tests/test_secoc.py."""
+    """make test installs .[test,mf4,parquet,auth,fleet] (Makefile), so CI runs the tests above,
+    tests/test_secoc.py and the Dask half of tests/test_fleet.py."""
     text = (ROOT / "Makefile").read_text()
-    assert "[test,mf4,parquet,auth]" in text
+    assert "[test,mf4,parquet,auth,fleet]" in text

@@ -81,6 +81,7 @@ def run_ecu(cfg, tmp):
     out["analysis"] = bench_ecu.analysis_times(captured, cfg["analysis_repeat"])
     out["cwt"] = bench_ecu.cwt_comparison(captured, cfg["cwt_repeat"])
     out["filler_capacity"] = bench_ecu.filler_capacity()
+    out["wake_penalty"] = bench_ecu.wake_penalty(starts=cfg["tick_starts"])
     out["model_switch"] = bench_ecu.model_switch_cost()
     from tools.bench.auth import secoc_cost
     out["secoc"] = secoc_cost(cfg["secoc_frames"], cfg["secoc_repeat"])
@@ -198,6 +199,12 @@ def table(r: dict, cfg: dict) -> str:
     if fc:
         row("ecu", "in-process input capacity (CPU per filler frame)",
             f"{_f(fc['capacity_frames_per_s'])} frames/s ({fc['filler_us_per_frame']} us/frame)")
+    wp = e.get("wake_penalty") or {}
+    if wp:
+        row("ecu", f"the same ticks ({wp['input_ms']:g} ms input) back to back vs after a {wp['idle_ms']:g} ms sleep "
+                   "each (as live): thread CPU p50/p99/max",
+            f"{_stats(wp['back_to_back_ms'])} vs {_stats(wp['after_sleep_ms'])} "
+            f"({wp['ratio_p50']}x / {wp['ratio_p99']}x)")
     ms = e.get("model_switch") or {}
     if ms:
         row("ecu", "ESKF adopts learned model (report tick): default BLAS threads vs OPENBLAS_NUM_THREADS=1",

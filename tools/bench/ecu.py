@@ -51,8 +51,9 @@ def plant_messages(cycle_s: float, starts: int, filler_per_cycle: int = 0):
     return out
 
 
-def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None):
-    """Drive an EcuService tick by tick; returns per-tick (cpu s, wall s), reports, service."""
+def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None, idle_s: float = 0.0):
+    """Drive an EcuService tick by tick; returns per-tick (cpu s, wall s), reports, service.
+    idle_s: sleep this long before each tick (as the live ECU does between its ticks)."""
     import ecu.pipeline
     from ecu.pipeline import EcuPipeline
     from ecu.service import EcuService
@@ -76,6 +77,8 @@ def run_ticks(messages, cycle_s: float, tick_s: float = 0.02, capture=None):
             bus.feed(messages[i:j])
             i = j
             before = service.reports
+            if idle_s:
+                time.sleep(idle_s)
             c0, p0, w0 = time.thread_time(), time.process_time(), time.perf_counter()
             service.tick(k * tick_s)
             cpu.append(time.thread_time() - c0)
@@ -118,6 +121,21 @@ def tick_spread(runs: list[dict]) -> dict:
             spread[key + "_p99"] = {"min": v[0], "median": round(float(np.median(v)), 4), "max": v[-1]}
         out[cyc] = spread
     return out
+
+
+def wake_penalty(starts: int = 1, cycle_s: float = 0.01, idle_s: float = 0.018) -> dict:
+    """The same in-process ticks (10 ms input) back to back and with the live ECU's sleep before
+    each (idle_s, the 20 ms period less a tick): what waking from a sleep costs the tick's CPU on
+    this machine (caches and TLB refilled, a VM's vCPU rescheduled) — the part of a live tick's
+    cost beyond the in-process figure that is not the bus."""
+    messages = plant_messages(cycle_s, starts)
+    hot, _, _ = run_ticks(messages, cycle_s)
+    cold, _, _ = run_ticks(messages, cycle_s, idle_s=idle_s)
+    hot_ms, cold_ms = stats_ms(hot), stats_ms(cold)
+    return {"input_ms": 1e3 * cycle_s, "idle_ms": 1e3 * idle_s, "ticks": int(len(hot)),
+            "back_to_back_ms": hot_ms, "after_sleep_ms": cold_ms,
+            "ratio_p50": round(cold_ms["p50"] / hot_ms["p50"], 2) if hot_ms["p50"] else None,
+            "ratio_p99": round(cold_ms["p99"] / hot_ms["p99"], 2) if hot_ms["p99"] else None}
 
 
 def filler_capacity(n: int = 20000) -> dict:
