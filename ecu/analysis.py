@@ -25,6 +25,12 @@ class AnalysisConfig:
     f_min_hz: float = 5.0
     f_max_hz: float = 30.0            # drivetrain modes lie in 5…25 Hz; capped at 0.74 × Nyquist too
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
+    # the CWT's input is decimated (zero-phase FIR low-pass, scipy.signal.decimate) by the largest
+    # integer q with fs/q >= this: the search band ends at f_max_hz (30 Hz), 200 Hz samples it 6.7x
+    # over, and the report validates the CWT at 50-200 Hz; above it the transform's cost grows as
+    # N log N with nothing in the band (1 kHz input: CWT 4.2 of the analysis's 6 ms in-process,
+    # 18 ms live).  None: the samples as they come.
+    cwt_max_rate_hz: float | None = 200.0
     # ISG rows: the teeth loaded on the driving flank, the ISG-side chain torque above this in
     # all three samples of a row.  The chain law over the rows is the continuous two-stage one
     # (ecu.learning, module doc), so rows near and across the stage boundary need no band around
@@ -370,6 +376,21 @@ def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) ->
                           std, lr.rows_isg, 0, lr.condition, "resonance peak")
 
 
+def cwt_input(torque, excitation_hz, fs: float, max_rate_hz: float | None):
+    """(torque, excitation_hz, fs) decimated by q = floor(fs / max_rate_hz) where q >= 2: the
+    torque through scipy.signal.decimate's zero-phase FIR low-pass (order 20q, Hamming; flat in
+    the search band, which ends far below the new Nyquist frequency), the excitation (a smooth
+    per-sample frequency) sampled at the same instants 0, q, 2q, ...; else as they are."""
+    q = int(fs // max_rate_hz) if max_rate_hz else 1
+    if q < 2 or len(torque) < 8 * q:
+        return torque, excitation_hz, fs
+    from scipy.signal import decimate
+    torque = decimate(np.asarray(torque, dtype=float), q, ftype="fir", zero_phase=True)
+    if excitation_hz is not None:
+        excitation_hz = np.asarray(excitation_hz, dtype=float)[::q][:len(torque)]
+    return torque, excitation_hz, fs / q
+
+
 def analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig = AnalysisConfig()) -> StartAnalysis:
     """The start's analysis; a numerical failure inside (a corner case of the regressions on a
     degenerate window) is a start without results and a named reason, never an ECU that stops."""
@@ -397,7 +418,8 @@ def _analyse(window: Window, model: DrivetrainModel, config: AnalysisConfig, t0:
         if config.excitation_order is not None:
             exc = config.excitation_order * window.engine_speed / (2 * math.pi)
         torque = window.damper_torque if window.spring_torque is None else window.spring_torque
-        res = cwt.find_resonance(torque, fs, voices_per_octave=config.voices_per_octave,
+        torque, exc, fs_cwt = cwt_input(torque, exc, fs, config.cwt_max_rate_hz)
+        res = cwt.find_resonance(torque, fs_cwt, voices_per_octave=config.voices_per_octave,
                                  f_min=config.f_min_hz, f_max=f_max, detrend=config.detrend,
                                  excitation_hz=exc)
     except ValueError as exc:

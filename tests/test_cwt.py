@@ -323,3 +323,26 @@ def test_module_does_not_import_scipy():
     code = "import sys, ecu.cwt; assert not any(m.startswith('scipy') for m in sys.modules)"
     root = Path(__file__).resolve().parents[1]
     subprocess.run([sys.executable, "-c", code], check=True, cwd=root)
+
+
+def test_cwt_input_decimates_fast_inputs_and_keeps_the_peak():
+    """ecu.analysis.cwt_input: 1 kHz -> 200 Hz (q = 5), 2 kHz -> 200 Hz, 100 / 200 Hz as they
+    are; a decaying 14.5 Hz tone's resonance from the decimated samples matches the 1 kHz one."""
+    from ecu.analysis import cwt_input
+    rng = np.random.default_rng(3)
+    for fs, q in ((100.0, 1), (200.0, 1), (333.0, 1), (500.0, 2), (1000.0, 5), (2000.0, 10)):
+        x = rng.standard_normal(int(1.2 * fs))
+        exc = np.linspace(0.0, 40.0, x.size)
+        y, e, fs_out = cwt_input(x, exc, fs, 200.0)
+        assert fs_out == fs / q and len(y) == -(-x.size // q) and len(e) == len(y)
+        assert np.array_equal(e, exc[::q][:len(y)])
+        if q == 1:
+            assert y is x
+    fs = 1000.0
+    t = np.arange(int(1.2 * fs)) / fs
+    tone = np.where(t > 0.2, np.exp(-2 * np.pi * 14.5 * 0.05 * (t - 0.2)) * np.sin(2 * np.pi * 14.5 * (t - 0.2)), 0.0)
+    full = find_resonance(tone, fs, f_min=5.0, f_max=30.0)
+    y, _, fs_out = cwt_input(tone, None, fs, 200.0)
+    dec = find_resonance(y, fs_out, f_min=5.0, f_max=30.0)
+    assert dec.frequency_hz == pytest.approx(full.frequency_hz, rel=2e-3)
+    assert dec.amplitude == pytest.approx(full.amplitude, rel=1e-2)
