@@ -14,7 +14,7 @@ import enum
 
 __all__ = [
     "COUNTER_MODULO", "COUNTER_INVALID", "crc8_sae_j1850", "e2e_crc", "protect",
-    "check_crc", "next_counter", "E2EStatus", "CounterCheck",
+    "check_crc", "crc_checker", "next_counter", "E2EStatus", "CounterCheck",
 ]
 
 _POLY = 0x1D
@@ -70,6 +70,31 @@ def check_crc(data_id: int, data: bytes | bytearray) -> bool:
     if len(data) < 2:
         return False
     return data[0] == e2e_crc(data_id, data)
+
+
+_TABLE2: tuple[int, ...] = ()     # CRC-8 of two bytes: _TABLE2[(c ^ a) << 8 | b] == _TABLE[_TABLE[c ^ a] ^ b]
+
+
+def crc_checker(data_id: int):
+    """``check(data) -> bool``, equal to ``check_crc(data_id, data)`` for every payload, faster
+    for 8-byte frames: the CRC state after the Data ID bytes is computed once, the payload's
+    bytes 1..7 go through a two-byte table."""
+    global _TABLE2
+    if not _TABLE2:
+        _TABLE2 = tuple([_TABLE[y ^ b] for y in _TABLE for b in range(256)])     # 1.6 ms, once
+    state = crc8_sae_j1850(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), init=0x00) ^ 0xFF
+    table, table2 = _TABLE, _TABLE2
+
+    def check(data) -> bool:
+        if len(data) != 8:
+            return check_crc(data_id, data)
+        _, d1, d2, d3, d4, d5, d6, d7 = data
+        c = table2[(state ^ d1) << 8 | d2]
+        c = table2[(c ^ d3) << 8 | d4]
+        c = table2[(c ^ d5) << 8 | d6]
+        return data[0] == table[c ^ d7]
+
+    return check
 
 
 def next_counter(c: int) -> int:

@@ -43,6 +43,7 @@ idle, clean: q_T,ISG = 100 1.60/3.67/4.07 and 1.60/4.94/3.35 N·m; 50 1.84/3.11/
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,10 +172,13 @@ class Eskf:
         self.model = model
         self._segments = model.segments()
         self._bounds = [s[1] for s in self._segments[:-1]]
+        # ascending bounds (any physical model): the segment is a bisection, as the loop would find it
+        self._bounds_sorted = all(a <= b for a, b in zip(self._bounds, self._bounds[1:]))
         # per segment (slope, offset, C_s): the chain torque T(θ) + C_s·θ̇ without re-deriving C_s
         self._chain = [(slope, offset, segment_damping(model, slope)) for _, _, slope, offset in self._segments]
         self._cache: dict = {}
         self._step_cache: dict = {}
+        self._spans: dict = {}         # ts → (ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals
 
     @property
     def x(self) -> np.ndarray:
@@ -210,6 +214,10 @@ class Eskf:
             self._matrices(seg, ts / SUBSTEPS)
 
     def segment(self, theta: float) -> int:
+        """Index of the chain segment of twist θ (rad): the first whose upper bound exceeds θ
+        (the last for NaN)."""
+        if self._bounds_sorted:
+            return bisect_right(self._bounds, theta)
         for k, bound in enumerate(self._bounds):
             if theta < bound:
                 return k
@@ -347,8 +355,10 @@ class Eskf:
         torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds ANCHOR_SPAN_S apart (and the
         mean torque between), θ̂ is re-anchored on the characteristic at that torque.  Outside
         the gap, the converse check (_unload)."""
-        span = max(1, round(ANCHOR_SPAN_S / ts))
-        long_span = max(2, round(UNLOAD_SPAN_S / ts))
+        spans = self._spans.get(ts)
+        if spans is None:
+            spans = self._spans[ts] = (max(1, round(ANCHOR_SPAN_S / ts)), max(2, round(UNLOAD_SPAN_S / ts)))
+        span, long_span = spans
         history = self._isg_history
         history.append((isg_speed, isg_torque))
         if len(history) > long_span + 1:
@@ -356,10 +366,10 @@ class Eskf:
         m = self.model
 
         def implied_over(n):        # (ISG-side chain torque, mean T_ISG) over the last n intervals
-            mean_u = sum(u for _, u in history[-n:]) / n
+            mean_u = sum([h[1] for h in history[-n:]]) / n
             return m.gear_ratio * (m.inertia_isg * (isg_speed - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
 
-        if self._segments[self.segment(self.x[2])][2] != 0.0:
+        if self._chain[self.segment(self._v[2])][0] != 0.0:
             if len(history) == long_span + 1:
                 self._unload(*implied_over(long_span))
             return
@@ -372,7 +382,7 @@ class Eskf:
             if slope > 0:
                 th = (implied - offset) / slope
                 if a <= th <= b:
-                    self.x[2] = th
+                    self._v[2] = th
                     self.P[2, 2] = max(self.P[2, 2], (0.2 * abs(implied) / slope) ** 2)
                     self.anchors += 1
                     return
@@ -403,8 +413,9 @@ class Eskf:
         ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %, so the twist integral runs away
         at ~25 rad/s at idle) otherwise drives the estimate to 10⁴ N·m; held, it stays bounded
         and `saturated_steps` says the estimate is not to be trusted."""
-        theta = self.x[2]
-        torque = self.shaft_torque(theta)
+        theta = float(self._v[2])
+        slope, offset, _ = self._chain[self.segment(theta)]
+        torque = slope * theta + offset             # shaft_torque(θ̂)
         if abs(torque) <= self.tuning.torque_limit_nm:
             self.saturated = max(0, self.saturated - 1)
             return
@@ -416,7 +427,7 @@ class Eskf:
                 if a <= th <= b:
                     lo = th
         if math.isfinite(lo):
-            self.x[2] = lo
+            self._v[2] = lo
         self.saturated = 50
         self.saturated_steps += 1
 
@@ -433,18 +444,18 @@ class Eskf:
     def damper_torque(self) -> float:
         """T̂_shf = T(θ̂) + C·(ω̂_ICE − ω̂_ISG/i), N·m (eq. 13 with the damper's damping, see `damped`)."""
         v = self._v
-        theta = v[2]
+        theta = float(v[2])
         slope, offset, c = self._chain[self.segment(theta)]
         torque = slope * theta + offset
         if c:
-            torque += c * (v[0] - v[1] / self.model.gear_ratio)
-        return float(torque)
+            torque += c * (float(v[0]) - float(v[1]) / self.model.gear_ratio)
+        return torque
 
     @property
     def spring_torque(self) -> float:
         """T(θ̂), N·m: the elastic part of the damper torque (what the resonance search uses: the
         viscous part C·θ̇ carries the speed sensors' noise, differentiated)."""
-        return float(self.shaft_torque(self._v[2]))
+        return self.shaft_torque(float(self._v[2]))
 
     @property
     def disturbance(self) -> float:

@@ -106,6 +106,7 @@ class _Stream:
     grid_t: float | None = None        # a time on the sender's cycle grid (smoothed over accepted frames)
     crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
     read: object = None                # signal_reader of its message (None: cantools decodes)
+    crc_ok: object = None              # e2e.crc_checker of its ID: check_crc(frame_id, data)
 
     def reset(self):
         self.counter.reset()
@@ -140,7 +141,7 @@ class InputDecoder:
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
             self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
                                                  conflict=ConflictMonitor(), rate=RateMonitor(),
-                                                 read=signal_reader(msg))
+                                                 read=signal_reader(msg), crc_ok=e2e.crc_checker(msg.frame_id))
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
         # the contract's other IDs (outputs, PlantTruth): counted as ignored, not rejected
@@ -200,10 +201,9 @@ class InputDecoder:
         elif len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
             return False
-        if not e2e.check_crc(stream.frame_id, data):
+        if not stream.crc_ok(data):
             self._reject("crc")
             return False
-        t = float(msg.timestamp)
         if not math.isfinite(t):
             self._reject("timestamp")           # (a log line without a time) cannot be aligned
             return False
@@ -239,9 +239,10 @@ class InputDecoder:
             stream.counter.last_counter = previous
             self._reject("decode")
             return False
+        limits, isfinite = stream.signals, math.isfinite
         for name, value in values.items():
-            lo, hi = stream.signals.get(name, (None, None))
-            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+            lo, hi = limits.get(name, (None, None))
+            if not isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
                 stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
                 self._reject("range")
                 return False
@@ -323,7 +324,7 @@ class InputDecoder:
             # off the followed sender's grid: shed unread, unless its signal bytes are not the
             # flood's own (one comparison) and its CRC is valid: then the grid was lost (the flood
             # began before it was seen, the sender's clock moved) and this frame finds it again
-            if rate.dominant is None or data[2:] == rate.dominant or not e2e.check_crc(stream.frame_id, data):
+            if rate.dominant is None or data[2:] == rate.dominant or not stream.crc_ok(data):
                 self._reject("flood")
                 return False
             if rate.slot is not None:
@@ -332,7 +333,7 @@ class InputDecoder:
             rate.grid_t = t - n * cycle
             self.counts["flood_regrid"] += 1
         data = bytes(data)
-        if not e2e.check_crc(stream.frame_id, data):
+        if not stream.crc_ok(data):
             self._reject("flood")
             return False
         if rate.slot is None or rate.slot[0] != n:
