@@ -328,3 +328,22 @@ def test_require_messages(db, tmp_path):
     path.write_text(text)
     with pytest.raises(dbc.DbcError, match="IsgData.IsgTorque"):
         dbc.require_messages(dbc.load(path))
+
+
+def test_crc_checker_equals_check_crc():
+    """e2e.crc_checker (the fast path of ecu.frames) gives check_crc's verdict on every payload:
+    protected, one bit flipped, any length."""
+    import random
+    rng = random.Random(7)
+    for data_id in (0x000, 0x100, 0x101, 0x7FF, 0xFFFF):
+        check = e2e.crc_checker(data_id)
+        for _ in range(3000):
+            n = rng.choice((0, 1, 2, 7, 8, 8, 8, 9, 20))
+            data = bytes(rng.getrandbits(8) for _ in range(n))
+            if n == 8 and rng.random() < 0.5:
+                data = e2e.protect(data_id, data)
+                if rng.random() < 0.5:
+                    bit = rng.randrange(64)
+                    data = bytes(b ^ (1 << bit % 8) if k == bit // 8 else b for k, b in enumerate(data))
+            assert check(data) == e2e.check_crc(data_id, data)
+            assert check(bytearray(data)) == e2e.check_crc(data_id, data)

@@ -215,3 +215,24 @@ def test_a_speed_ratio_that_is_not_constant_is_no_gear_ratio():
     wheel = np.linspace(20.0, 40.0, 120)                               # a vehicle speeding up
     ratio, why = gear_ratio_from_speeds(engine, wheel, fired, ts=0.01)
     assert why is not None and "not constant" in why
+
+
+def test_eskf_segment_bisection_equals_the_scan():
+    """Eskf.segment by bisection finds the segment the scan of the bounds finds (edges, ±inf, NaN,
+    numpy scalars); bounds out of order (no physical model) fall back to the scan."""
+    eskf = Eskf(DrivetrainModel())
+    bounds = eskf._bounds
+
+    def scan(theta):
+        return next((k for k, b in enumerate(bounds) if theta < b), len(bounds))
+
+    rng = np.random.default_rng(3)
+    span = 2.0 * max(abs(b) for b in bounds)
+    thetas = [*bounds, np.nextafter(bounds[0], -1.0), np.nextafter(bounds[-1], 1.0), -np.inf, np.inf, np.nan,
+              *rng.uniform(-span, span, 500), *map(np.float64, rng.uniform(-span, span, 100))]
+    assert eskf._bounds_sorted
+    for theta in thetas:
+        assert eskf.segment(theta) == scan(theta)
+    bounds = eskf._bounds = [0.1, -0.1]
+    eskf._bounds_sorted = False
+    assert [eskf.segment(t) for t in (0.0, -0.2, 0.2)] == [scan(t) for t in (0.0, -0.2, 0.2)] == [0, 0, 2]
