@@ -451,6 +451,14 @@ class Eskf:
             torque += c * (float(v[0]) - float(v[1]) / self.model.gear_ratio)
         return torque
 
+    def torques(self) -> tuple[float, float]:
+        """(damper_torque, spring_torque), N·m, from one segment lookup."""
+        v = self._v
+        theta = float(v[2])
+        slope, offset, c = self._chain[self.segment(theta)]
+        spring = slope * theta + offset
+        return (spring + c * (float(v[0]) - float(v[1]) / self.model.gear_ratio) if c else spring), spring
+
     @property
     def spring_torque(self) -> float:
         """T(θ̂), N·m: the elastic part of the damper torque (what the resonance search uses: the

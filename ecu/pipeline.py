@@ -158,8 +158,8 @@ class EcuPipeline:
         fired = bool(fuel_injection) if fuel_injection is not None else \
             engine_speed * RPM_PER_RAD_S >= self.start_config.fired_fraction * self.start_config.idle_speed_rpm
         eskf = self.eskf
-        row = (t, dt, engine_speed, isg_speed, isg_torque, eskf.damper_torque, fired, filled, eskf.valid,
-               eskf.spring_torque)
+        damper, spring = eskf.torques()
+        row = (t, dt, engine_speed, isg_speed, isg_torque, damper, fired, filled, eskf.valid, spring)
         self._history.append(row)
         if self._window is not None:
             self._window.append(row)

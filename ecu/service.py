@@ -322,10 +322,13 @@ class EcuService:
     def _watch_inputs(self) -> None:
         """Two senders on an input ID or a flood (ecu.input_guard): a fault line when it begins,
         `fault_cleared` when it ends; a start during it is not learned (EcuPipeline.taint)."""
+        conflicts, floods = self.decoder.conflicts, self.decoder.floods
+        if not (conflicts or floods or self.distrusted):
+            return                              # (the usual tick: nothing now, nothing before)
         now = {f"{name} input conflict": "two senders on one ID (interleaved alive counters)"
-               for name in self.decoder.conflicts}
+               for name in conflicts}
         now.update({f"{name} input flood": "frames above 3x the input's rate, shed before decoding"
-                    for name in self.decoder.floods})
+                    for name in floods})
         for fault in sorted(set(now) - set(self.distrusted)):
             self.emit({"event": "fault", "fault": fault, "t": self.pipeline.last_t, "detail": now[fault],
                        "frames": self.decoder.summary()["rejected"]})

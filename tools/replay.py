@@ -19,6 +19,7 @@ from collections import Counter
 import numpy as np
 
 from dbc.errors import UsageError
+from tools.logio.base import KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE
 from tools.logio.units import INPUTS, REQUIRED, Extract
 from tools.plot import Recorder, aligned_truth, truth_of
 from tools.rig.replay_bus import ReplayBus
@@ -95,7 +96,6 @@ class LogFrame:
                  "dlc", "data")
 
     def __init__(self, timestamp, arbitration_id, is_extended_id, kind, dlc, data):
-        from tools.logio.base import KIND_ERROR, KIND_FD, KIND_REMOTE
         self.timestamp, self.arbitration_id, self.is_extended_id = timestamp, arbitration_id, is_extended_id
         self.is_error_frame, self.is_remote_frame, self.is_fd = kind == KIND_ERROR, kind == KIND_REMOTE, kind == KIND_FD
         self.dlc, self.data = dlc, data
@@ -104,17 +104,20 @@ class LogFrame:
 def _frames(chunk, ignored_ids=frozenset()):
     """(timestamp, frame) for each row of the chunk with a finite timestamp, in log order; frame is
     None for a classic data frame on a standard ID in `ignored_ids` (counted, never decoded)."""
-    from tools.logio.base import KIND_DATA
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
-    data = chunk.data
+    rows, width = chunk.data.tobytes(), chunk.data.shape[1]     # row i: rows[i·width:(i+1)·width]
+    long_payloads = chunk.long_payloads
+    isfinite = math.isfinite
     for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
         t = ts[i]
-        if not math.isfinite(t):
+        if not isfinite(t):
             continue
         if kind == KIND_DATA and not ext[i] and ids[i] in ignored_ids:
             yield t, None
         else:
-            payload = data[i, :dlc].tobytes() if kind == KIND_DATA and i not in chunk.long_payloads else chunk.payload(i)
+            start = i * width
+            payload = rows[start:start + min(dlc, width)] if kind == KIND_DATA and i not in long_payloads \
+                else chunk.payload(i)           # (data[i, :dlc].tobytes(), without numpy per frame)
             yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload)
 
 
