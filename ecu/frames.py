@@ -56,6 +56,10 @@ CYCLE_INTERVALS = 8         # intervals per stream that measure the actual input
 # on each frame of a 10 ms cycle one pair is a coin toss, the mean of 10 is wrong 3 times in 10⁵
 MIN_PAIRS = 10
 RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
+# the alive counter's verdicts, as module constants (an Enum member per lookup costs, per frame)
+_OK, _OK_SOME_LOST, _REPEATED, _WRONG_SEQUENCE, _INVALID = (
+    e2e.E2EStatus.OK, e2e.E2EStatus.OK_SOME_LOST, e2e.E2EStatus.REPEATED, e2e.E2EStatus.WRONG_SEQUENCE,
+    e2e.E2EStatus.INVALID)
 
 
 def signal_reader(message):
@@ -213,15 +217,15 @@ class InputDecoder:
             stream.candidate = None
         previous = stream.counter.last_counter
         status = stream.counter.check(counter)
-        if status is e2e.E2EStatus.INVALID:
+        if status is _INVALID:
             self._reject("counter_invalid")
             return False
-        if status is e2e.E2EStatus.REPEATED:
+        if status is _REPEATED:
             stream.conflict.note(data != stream.last_data)     # other data: a second sender
             self._reject("counter_repeated")
             return False
         step = None                             # sequence step; None: (re)start
-        if status is e2e.E2EStatus.WRONG_SEQUENCE:
+        if status is _WRONG_SEQUENCE:
             stream.conflict.note(True)
             stream.counter.last_counter = previous          # not adopted from one frame
             cand, stream.candidate = stream.candidate, (counter, t)
@@ -230,9 +234,9 @@ class InputDecoder:
                 return False
             stream.counter.last_counter = counter           # a second frame continues it: follow
             step = self._resync_step(stream, counter, previous, t)
-        elif status is e2e.E2EStatus.OK_SOME_LOST:
+        elif status is _OK_SOME_LOST:
             step = 1 + stream.counter.last_lost
-        elif status is e2e.E2EStatus.OK:
+        elif status is _OK:
             step = 1
         values = self._decode(stream, data)
         if values is None:
