@@ -82,3 +82,32 @@ def test_eskf_keeps_its_prior_and_treats_inf_as_lost():
         f.reset(50.0, 100.0)
         f.step(0.01, 20.0, speed, 101.0)
     assert (e.x == e2.x).all() and (e.P == e2.P).all()
+
+
+def test_replay_frames_payloads_as_the_chunk_rows():
+    """tools.replay._frames slices each payload from the chunk's bytes: the same bytes as
+    data[i, :dlc] (dlc 0..8, over 8 kept to the row), the chunk's payload for remote, error, FD
+    and long frames; rows without a finite time left out, ignored IDs as None."""
+    from tools.logio.base import KIND_DATA, KIND_ERROR, KIND_FD, KIND_REMOTE, make_chunk
+    from tools.replay import _frames
+    rng = random.Random(5)
+    n = 400
+    kinds = [rng.choice((KIND_DATA,) * 6 + (KIND_ERROR, KIND_REMOTE, KIND_FD)) for _ in range(n)]
+    dlcs = [rng.choice((0, 1, 5, 8, 8, 8, 12, 15)) for _ in range(n)]
+    ts = [float("nan") if rng.random() < 0.05 else 0.001 * i for i in range(n)]
+    ids = [rng.choice((0x100, 0x101, 0x200, 0x7FF)) for _ in range(n)]
+    ext = [rng.random() < 0.1 for _ in range(n)]
+    data = [rng.getrandbits(8) for _ in range(8 * n)]
+    long = {i: bytes(rng.getrandbits(8) for _ in range(20)) for i in range(n) if kinds[i] == KIND_FD and i % 2}
+    chunk = make_chunk((ts, ids, ext, dlcs, data, kinds), "test", long)
+    got = list(_frames(chunk, frozenset({0x200})))
+    rows = [i for i in range(n) if ts[i] == ts[i]]
+    assert [t for t, _ in got] == [ts[i] for i in rows]
+    for (_, frame), i in zip(got, rows):
+        if kinds[i] == KIND_DATA and not ext[i] and ids[i] == 0x200:
+            assert frame is None
+            continue
+        want = chunk.data[i, :dlcs[i]].tobytes() if kinds[i] == KIND_DATA and i not in long else chunk.payload(i)
+        assert frame.data == want and frame.dlc == dlcs[i] and frame.arbitration_id == ids[i]
+        assert (frame.is_error_frame, frame.is_remote_frame, frame.is_fd) == \
+            (kinds[i] == KIND_ERROR, kinds[i] == KIND_REMOTE, kinds[i] == KIND_FD)

@@ -236,3 +236,12 @@ def test_eskf_segment_bisection_equals_the_scan():
     bounds = eskf._bounds = [0.1, -0.1]
     eskf._bounds_sorted = False
     assert [eskf.segment(t) for t in (0.0, -0.2, 0.2)] == [scan(t) for t in (0.0, -0.2, 0.2)] == [0, 0, 2]
+
+
+def test_eskf_torques_equal_the_properties():
+    """Eskf.torques() (the window row's pair) is (damper_torque, spring_torque) in every segment."""
+    eskf = Eskf(DrivetrainModel())
+    for theta in np.linspace(-0.5, 0.5, 101):
+        eskf.reset(80.0, 240.0, float(theta))
+        eskf.x[0] += 3.0
+        assert eskf.torques() == (eskf.damper_torque, eskf.spring_torque)
