@@ -280,11 +280,11 @@ class Eskf:
         p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
         (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
         v = self._v
-        seg0 = self.segment(v[2])
+        seg0 = self.segment(v.item(2))
         m, phi4, q = self._step_matrices(seg0, ts)
         v[4] = isg_torque
         s = m @ v
-        if self.segment(s[2]) != seg0:
+        if self.segment(s.item(2)) != seg0:
             s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
             s[4:] /= ts                               # interval integrals → mean speeds
             p[4:, :] /= ts
@@ -296,8 +296,9 @@ class Eskf:
         if isfinite(engine_speed) and isfinite(isg_speed):             # both measured
             ia, ib = self._measured
             r = self._r
-            y0, y1 = engine_speed - s[ia], isg_speed - s[ib]
-            a, b, d = p[ia, ia] + r, p[ia, ib], p[ib, ib] + r
+            # (Python floats: the same IEEE arithmetic as numpy's scalars, without their overhead)
+            y0, y1 = engine_speed - s.item(ia), isg_speed - s.item(ib)
+            a, b, d = p.item(ia, ia) + r, p.item(ia, ib), p.item(ib, ib) + r
             det = a * d - b * b
             s_inv = np.array(((d / det, -b / det), (-b / det, a / det)))   # closed-form 2×2 S⁻¹
             k = p[:, self._hsl] @ s_inv                 # K = P Hᵀ S⁻¹
@@ -369,7 +370,7 @@ class Eskf:
             mean_u = sum([h[1] for h in history[-n:]]) / n
             return m.gear_ratio * (m.inertia_isg * (isg_speed - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
 
-        if self._chain[self.segment(self._v[2])][0] != 0.0:
+        if self._chain[self.segment(self._v.item(2))][0] != 0.0:
             if len(history) == long_span + 1:
                 self._unload(*implied_over(long_span))
             return
@@ -413,7 +414,7 @@ class Eskf:
         ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %, so the twist integral runs away
         at ~25 rad/s at idle) otherwise drives the estimate to 10⁴ N·m; held, it stays bounded
         and `saturated_steps` says the estimate is not to be trusted."""
-        theta = float(self._v[2])
+        theta = self._v.item(2)
         slope, offset, _ = self._chain[self.segment(theta)]
         torque = slope * theta + offset             # shaft_torque(θ̂)
         if abs(torque) <= self.tuning.torque_limit_nm:
@@ -453,11 +454,10 @@ class Eskf:
 
     def torques(self) -> tuple[float, float]:
         """(damper_torque, spring_torque), N·m, from one segment lookup."""
-        v = self._v
-        theta = float(v[2])
+        w_ice, w_isg, theta = self._v.tolist()[:3]
         slope, offset, c = self._chain[self.segment(theta)]
         spring = slope * theta + offset
-        return (spring + c * (float(v[0]) - float(v[1]) / self.model.gear_ratio) if c else spring), spring
+        return (spring + c * (w_ice - w_isg / self.model.gear_ratio) if c else spring), spring
 
     @property
     def spring_torque(self) -> float:
