@@ -16,3 +16,10 @@ class Sample:
     seq: int                  # ISG sequence number
     resync: bool = False      # first sample after a (re)start: dt is one cycle by convention
     cycle: float = 0.0        # s, the input cycle the sequence step stands for
+
+    def __init__(self, t: float, dt: float, engine_speed: float, isg_speed: float, isg_torque: float,
+                 fuel_injection: bool | None, seq: int, resync: bool = False, cycle: float = 0.0):
+        # the fields at once (a frozen dataclass's own __init__ sets them one object.__setattr__
+        # at a time: 2.3 against 0.7 us, and the decoder makes one per input cycle)
+        self.__dict__.update(t=t, dt=dt, engine_speed=engine_speed, isg_speed=isg_speed, isg_torque=isg_torque,
+                             fuel_injection=fuel_injection, seq=seq, resync=resync, cycle=cycle)

@@ -245,3 +245,17 @@ def test_eskf_torques_equal_the_properties():
         eskf.reset(80.0, 240.0, float(theta))
         eskf.x[0] += 3.0
         assert eskf.torques() == (eskf.damper_torque, eskf.spring_torque)
+
+
+def test_sample_init_is_the_dataclass():
+    """Sample's own __init__ (all fields at once) makes what the frozen dataclass's would: equal,
+    hashable, frozen, replace/asdict/fields, defaults."""
+    import dataclasses
+    a = Sample(1.0, 0.01, 2.0, 3.0, 4.0, None, 5)
+    b = Sample(t=1.0, dt=0.01, engine_speed=2.0, isg_speed=3.0, isg_torque=4.0, fuel_injection=None, seq=5,
+               resync=False, cycle=0.0)
+    assert a == b and hash(a) == hash(b)
+    assert [f.name for f in dataclasses.fields(a)] == list(dataclasses.asdict(a)) == list(vars(a))
+    assert dataclasses.replace(a, cycle=0.01).cycle == 0.01 and a.cycle == 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.t = 2.0
