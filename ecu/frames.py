@@ -238,7 +238,9 @@ class InputDecoder:
             step = 1 + stream.counter.last_lost
         elif status is _OK:
             step = 1
-        values = self._decode(stream, data)
+        values = stream.read(data) if stream.read is not None else None     # (_decode's fast path)
+        if values is None:
+            values = self._decode(stream, data)
         if values is None:
             stream.counter.last_counter = previous
             self._reject("decode")

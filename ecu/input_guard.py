@@ -60,6 +60,9 @@ class ConflictMonitor:
         self.raised = 0           # times raised
 
     def note(self, anomaly: bool) -> None:
+        if not (anomaly or self.n or self.active):
+            self.flags.append(False)            # (a clean frame in a clean window: nothing else changes)
+            return
         if len(self.flags) == CONFLICT_FRAMES:
             self.n -= self.flags[0]
         self.flags.append(anomaly)

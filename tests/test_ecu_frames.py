@@ -328,3 +328,25 @@ def test_random_fault_sequences_keep_samples_right(faults, seed):
     assert all(0 <= k < len(faults) and faults[k] != "drop" for k in ks)
     # a cycle whose EngineData was dropped leaves (if at all) as a partial sample, never paired
     assert all(math.isnan(s.engine_speed) for k, s in zip(ks, samples) if faults[k] == "drop_eng")
+
+
+def test_conflict_monitor_counts_the_window():
+    """ConflictMonitor (its clean-frame shortcut included): n is the anomalies among the last
+    CONFLICT_FRAMES notes, raised at CONFLICT_RAISE, cleared at CONFLICT_CLEAR or fewer."""
+    import random
+    from collections import deque as _deque
+
+    from ecu.input_guard import CONFLICT_CLEAR, CONFLICT_FRAMES, CONFLICT_RAISE, ConflictMonitor
+    rng = random.Random(11)
+    mon, window, active, raised = ConflictMonitor(), _deque(maxlen=CONFLICT_FRAMES), False, 0
+    for k in range(5000):
+        anomaly = rng.random() < (0.4 if (k // 300) % 2 else 0.02)
+        mon.note(anomaly)
+        window.append(anomaly)
+        n = sum(window)
+        if not active and n >= CONFLICT_RAISE:
+            active, raised = True, raised + 1
+        elif active and n <= CONFLICT_CLEAR:
+            active = False
+        assert (mon.n, mon.active, mon.raised, list(mon.flags)) == (n, active, raised, list(window))
+    assert raised > 3
