@@ -179,7 +179,10 @@ def offline_analysis(tmp: Path, starts: int) -> dict:
         # imports, first calls) that a 1-start log of the same plant measures
         one = tmp / "one_start.log"
         run_child([PY, "-m", "plant", "--log", str(one), "--starts", "1"])
-        fixed = run_child([PY, "-m", "tools.analyze", str(one), "-q"])
+        # the fixed cost is the least of 3 runs: one run's varied by 0.4 s on a loaded machine (a
+        # 20-start log's figure then by 20 ms a start)
+        runs = [run_child([PY, "-m", "tools.analyze", str(one), "-q"]) for _ in range(3)]
+        fixed = min(runs, key=lambda r: (r["rc"] != 0, r["cpu_s"]))
         if fixed["rc"] == 0:
             out["cpu_s_one_start_log"] = fixed["cpu_s"]
             out["cpu_ms_per_added_start"] = round(1e3 * (res["cpu_s"] - fixed["cpu_s"]) / (starts - 1), 2)
