@@ -43,6 +43,7 @@ idle, clean: q_T,ISG = 100 1.60/3.67/4.07 and 1.60/4.94/3.35 N·m; 50 1.84/3.11/
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,10 +172,13 @@ class Eskf:
         self.model = model
         self._segments = model.segments()
         self._bounds = [s[1] for s in self._segments[:-1]]
+        # ascending bounds (any physical model): the segment is a bisection, as the loop would find it
+        self._bounds_sorted = all(a <= b for a, b in zip(self._bounds, self._bounds[1:]))
         # per segment (slope, offset, C_s): the chain torque T(θ) + C_s·θ̇ without re-deriving C_s
         self._chain = [(slope, offset, segment_damping(model, slope)) for _, _, slope, offset in self._segments]
         self._cache: dict = {}
         self._step_cache: dict = {}
+        self._spans: dict = {}         # ts → (ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals
 
     @property
     def x(self) -> np.ndarray:
@@ -210,6 +214,10 @@ class Eskf:
             self._matrices(seg, ts / SUBSTEPS)
 
     def segment(self, theta: float) -> int:
+        """Index of the chain segment of twist θ (rad): the first whose upper bound exceeds θ
+        (the last for NaN)."""
+        if self._bounds_sorted:
+            return bisect_right(self._bounds, theta)
         for k, bound in enumerate(self._bounds):
             if theta < bound:
                 return k
@@ -272,11 +280,11 @@ class Eskf:
         p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
         (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
         v = self._v
-        seg0 = self.segment(v[2])
+        seg0 = self.segment(v.item(2))
         m, phi4, q = self._step_matrices(seg0, ts)
         v[4] = isg_torque
         s = m @ v
-        if self.segment(s[2]) != seg0:
+        if self.segment(s.item(2)) != seg0:
             s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
             s[4:] /= ts                               # interval integrals → mean speeds
             p[4:, :] /= ts
@@ -288,8 +296,9 @@ class Eskf:
         if isfinite(engine_speed) and isfinite(isg_speed):             # both measured
             ia, ib = self._measured
             r = self._r
-            y0, y1 = engine_speed - s[ia], isg_speed - s[ib]
-            a, b, d = p[ia, ia] + r, p[ia, ib], p[ib, ib] + r
+            # (Python floats: the same IEEE arithmetic as numpy's scalars, without their overhead)
+            y0, y1 = engine_speed - s.item(ia), isg_speed - s.item(ib)
+            a, b, d = p.item(ia, ia) + r, p.item(ia, ib), p.item(ib, ib) + r
             det = a * d - b * b
             s_inv = np.array(((d / det, -b / det), (-b / det, a / det)))   # closed-form 2×2 S⁻¹
             k = p[:, self._hsl] @ s_inv                 # K = P Hᵀ S⁻¹
@@ -347,8 +356,10 @@ class Eskf:
         torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds ANCHOR_SPAN_S apart (and the
         mean torque between), θ̂ is re-anchored on the characteristic at that torque.  Outside
         the gap, the converse check (_unload)."""
-        span = max(1, round(ANCHOR_SPAN_S / ts))
-        long_span = max(2, round(UNLOAD_SPAN_S / ts))
+        spans = self._spans.get(ts)
+        if spans is None:
+            spans = self._spans[ts] = (max(1, round(ANCHOR_SPAN_S / ts)), max(2, round(UNLOAD_SPAN_S / ts)))
+        span, long_span = spans
         history = self._isg_history
         history.append((isg_speed, isg_torque))
         if len(history) > long_span + 1:
@@ -356,10 +367,10 @@ class Eskf:
         m = self.model
 
         def implied_over(n):        # (ISG-side chain torque, mean T_ISG) over the last n intervals
-            mean_u = sum(u for _, u in history[-n:]) / n
+            mean_u = sum([h[1] for h in history[-n:]]) / n
             return m.gear_ratio * (m.inertia_isg * (isg_speed - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
 
-        if self._segments[self.segment(self.x[2])][2] != 0.0:
+        if self._chain[self.segment(self._v.item(2))][0] != 0.0:
             if len(history) == long_span + 1:
                 self._unload(*implied_over(long_span))
             return
@@ -372,7 +383,7 @@ class Eskf:
             if slope > 0:
                 th = (implied - offset) / slope
                 if a <= th <= b:
-                    self.x[2] = th
+                    self._v[2] = th
                     self.P[2, 2] = max(self.P[2, 2], (0.2 * abs(implied) / slope) ** 2)
                     self.anchors += 1
                     return
@@ -403,8 +414,9 @@ class Eskf:
         ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %, so the twist integral runs away
         at ~25 rad/s at idle) otherwise drives the estimate to 10⁴ N·m; held, it stays bounded
         and `saturated_steps` says the estimate is not to be trusted."""
-        theta = self.x[2]
-        torque = self.shaft_torque(theta)
+        theta = self._v.item(2)
+        slope, offset, _ = self._chain[self.segment(theta)]
+        torque = slope * theta + offset             # shaft_torque(θ̂)
         if abs(torque) <= self.tuning.torque_limit_nm:
             self.saturated = max(0, self.saturated - 1)
             return
@@ -416,7 +428,7 @@ class Eskf:
                 if a <= th <= b:
                     lo = th
         if math.isfinite(lo):
-            self.x[2] = lo
+            self._v[2] = lo
         self.saturated = 50
         self.saturated_steps += 1
 
@@ -433,18 +445,25 @@ class Eskf:
     def damper_torque(self) -> float:
         """T̂_shf = T(θ̂) + C·(ω̂_ICE − ω̂_ISG/i), N·m (eq. 13 with the damper's damping, see `damped`)."""
         v = self._v
-        theta = v[2]
+        theta = float(v[2])
         slope, offset, c = self._chain[self.segment(theta)]
         torque = slope * theta + offset
         if c:
-            torque += c * (v[0] - v[1] / self.model.gear_ratio)
-        return float(torque)
+            torque += c * (float(v[0]) - float(v[1]) / self.model.gear_ratio)
+        return torque
+
+    def torques(self) -> tuple[float, float]:
+        """(damper_torque, spring_torque), N·m, from one segment lookup."""
+        w_ice, w_isg, theta = self._v.tolist()[:3]
+        slope, offset, c = self._chain[self.segment(theta)]
+        spring = slope * theta + offset
+        return (spring + c * (w_ice - w_isg / self.model.gear_ratio) if c else spring), spring
 
     @property
     def spring_torque(self) -> float:
         """T(θ̂), N·m: the elastic part of the damper torque (what the resonance search uses: the
         viscous part C·θ̇ carries the speed sensors' noise, differentiated)."""
-        return float(self.shaft_torque(self._v[2]))
+        return self.shaft_torque(float(self._v[2]))
 
     @property
     def disturbance(self) -> float:

@@ -56,6 +56,10 @@ CYCLE_INTERVALS = 8         # intervals per stream that measure the actual input
 # on each frame of a 10 ms cycle one pair is a coin toss, the mean of 10 is wrong 3 times in 10⁵
 MIN_PAIRS = 10
 RESTART_GAP_CYCLES = 7.5    # a longer silence restarts the stream (the counter cannot bridge it)
+# the alive counter's verdicts, as module constants (an Enum member per lookup costs, per frame)
+_OK, _OK_SOME_LOST, _REPEATED, _WRONG_SEQUENCE, _INVALID = (
+    e2e.E2EStatus.OK, e2e.E2EStatus.OK_SOME_LOST, e2e.E2EStatus.REPEATED, e2e.E2EStatus.WRONG_SEQUENCE,
+    e2e.E2EStatus.INVALID)
 
 
 def signal_reader(message):
@@ -106,6 +110,7 @@ class _Stream:
     grid_t: float | None = None        # a time on the sender's cycle grid (smoothed over accepted frames)
     crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
     read: object = None                # signal_reader of its message (None: cantools decodes)
+    crc_ok: object = None              # e2e.crc_checker of its ID: check_crc(frame_id, data)
 
     def reset(self):
         self.counter.reset()
@@ -140,7 +145,7 @@ class InputDecoder:
             limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
             self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
                                                  conflict=ConflictMonitor(), rate=RateMonitor(),
-                                                 read=signal_reader(msg))
+                                                 read=signal_reader(msg), crc_ok=e2e.crc_checker(msg.frame_id))
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
         # the contract's other IDs (outputs, PlantTruth): counted as ignored, not rejected
@@ -200,10 +205,9 @@ class InputDecoder:
         elif len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
             return False
-        if not e2e.check_crc(stream.frame_id, data):
+        if not stream.crc_ok(data):
             self._reject("crc")
             return False
-        t = float(msg.timestamp)
         if not math.isfinite(t):
             self._reject("timestamp")           # (a log line without a time) cannot be aligned
             return False
@@ -213,15 +217,15 @@ class InputDecoder:
             stream.candidate = None
         previous = stream.counter.last_counter
         status = stream.counter.check(counter)
-        if status is e2e.E2EStatus.INVALID:
+        if status is _INVALID:
             self._reject("counter_invalid")
             return False
-        if status is e2e.E2EStatus.REPEATED:
+        if status is _REPEATED:
             stream.conflict.note(data != stream.last_data)     # other data: a second sender
             self._reject("counter_repeated")
             return False
         step = None                             # sequence step; None: (re)start
-        if status is e2e.E2EStatus.WRONG_SEQUENCE:
+        if status is _WRONG_SEQUENCE:
             stream.conflict.note(True)
             stream.counter.last_counter = previous          # not adopted from one frame
             cand, stream.candidate = stream.candidate, (counter, t)
@@ -230,18 +234,21 @@ class InputDecoder:
                 return False
             stream.counter.last_counter = counter           # a second frame continues it: follow
             step = self._resync_step(stream, counter, previous, t)
-        elif status is e2e.E2EStatus.OK_SOME_LOST:
+        elif status is _OK_SOME_LOST:
             step = 1 + stream.counter.last_lost
-        elif status is e2e.E2EStatus.OK:
+        elif status is _OK:
             step = 1
-        values = self._decode(stream, data)
+        values = stream.read(data) if stream.read is not None else None     # (_decode's fast path)
+        if values is None:
+            values = self._decode(stream, data)
         if values is None:
             stream.counter.last_counter = previous
             self._reject("decode")
             return False
+        limits, isfinite = stream.signals, math.isfinite
         for name, value in values.items():
-            lo, hi = stream.signals.get(name, (None, None))
-            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
+            lo, hi = limits.get(name, (None, None))
+            if not isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
                 stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
                 self._reject("range")
                 return False
@@ -323,7 +330,7 @@ class InputDecoder:
             # off the followed sender's grid: shed unread, unless its signal bytes are not the
             # flood's own (one comparison) and its CRC is valid: then the grid was lost (the flood
             # began before it was seen, the sender's clock moved) and this frame finds it again
-            if rate.dominant is None or data[2:] == rate.dominant or not e2e.check_crc(stream.frame_id, data):
+            if rate.dominant is None or data[2:] == rate.dominant or not stream.crc_ok(data):
                 self._reject("flood")
                 return False
             if rate.slot is not None:
@@ -332,7 +339,7 @@ class InputDecoder:
             rate.grid_t = t - n * cycle
             self.counts["flood_regrid"] += 1
         data = bytes(data)
-        if not e2e.check_crc(stream.frame_id, data):
+        if not stream.crc_ok(data):
             self._reject("flood")
             return False
         if rate.slot is None or rate.slot[0] != n:

@@ -215,3 +215,47 @@ def test_a_speed_ratio_that_is_not_constant_is_no_gear_ratio():
     wheel = np.linspace(20.0, 40.0, 120)                               # a vehicle speeding up
     ratio, why = gear_ratio_from_speeds(engine, wheel, fired, ts=0.01)
     assert why is not None and "not constant" in why
+
+
+def test_eskf_segment_bisection_equals_the_scan():
+    """Eskf.segment by bisection finds the segment the scan of the bounds finds (edges, ±inf, NaN,
+    numpy scalars); bounds out of order (no physical model) fall back to the scan."""
+    eskf = Eskf(DrivetrainModel())
+    bounds = eskf._bounds
+
+    def scan(theta):
+        return next((k for k, b in enumerate(bounds) if theta < b), len(bounds))
+
+    rng = np.random.default_rng(3)
+    span = 2.0 * max(abs(b) for b in bounds)
+    thetas = [*bounds, np.nextafter(bounds[0], -1.0), np.nextafter(bounds[-1], 1.0), -np.inf, np.inf, np.nan,
+              *rng.uniform(-span, span, 500), *map(np.float64, rng.uniform(-span, span, 100))]
+    assert eskf._bounds_sorted
+    for theta in thetas:
+        assert eskf.segment(theta) == scan(theta)
+    bounds = eskf._bounds = [0.1, -0.1]
+    eskf._bounds_sorted = False
+    assert [eskf.segment(t) for t in (0.0, -0.2, 0.2)] == [scan(t) for t in (0.0, -0.2, 0.2)] == [0, 0, 2]
+
+
+def test_eskf_torques_equal_the_properties():
+    """Eskf.torques() (the window row's pair) is (damper_torque, spring_torque) in every segment."""
+    eskf = Eskf(DrivetrainModel())
+    for theta in np.linspace(-0.5, 0.5, 101):
+        eskf.reset(80.0, 240.0, float(theta))
+        eskf.x[0] += 3.0
+        assert eskf.torques() == (eskf.damper_torque, eskf.spring_torque)
+
+
+def test_sample_init_is_the_dataclass():
+    """Sample's own __init__ (all fields at once) makes what the frozen dataclass's would: equal,
+    hashable, frozen, replace/asdict/fields, defaults."""
+    import dataclasses
+    a = Sample(1.0, 0.01, 2.0, 3.0, 4.0, None, 5)
+    b = Sample(t=1.0, dt=0.01, engine_speed=2.0, isg_speed=3.0, isg_torque=4.0, fuel_injection=None, seq=5,
+               resync=False, cycle=0.0)
+    assert a == b and hash(a) == hash(b)
+    assert [f.name for f in dataclasses.fields(a)] == list(dataclasses.asdict(a)) == list(vars(a))
+    assert dataclasses.replace(a, cycle=0.01).cycle == 0.01 and a.cycle == 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.t = 2.0
