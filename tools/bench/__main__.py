@@ -2,11 +2,14 @@
 pick instead, side by side in one run.
 
     python -m tools.bench [--quick | --long] [--frames N] [--seconds S] [--json PATH]
-                          [--only SECTION,...] [--keep DIR]
+                          [--only SECTION,...] [--keep DIR] [--repeat N] [--readme]
 
-Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, post-start analysis,
-CWT vs PyWavelets, SecOC's sign and verify cost per frame), bus (output period and jitter seen by an independent listener process,
-drift, start-up, ECU memory), load (input frame rate the ECU handles; where udp_multicast
+Sections (all by default): plant, ecu (tick cost at 20/10/1 ms input, thread and process CPU,
+min / median / max over --repeat runs, the same ticks after the live period's sleep, post-start
+analysis, CWT vs PyWavelets, SecOC's sign and verify cost per frame), bus (output period and
+jitter seen by an independent listener process, drift, start-up, ECU memory; the ECU under
+SCHED_FIFO, the default scheduler beside it), live (plant + ECU as two processes at 10 and 1 ms
+input, --repeat runs: tick wall, overruns, analysis, jitter beside the in-process figures), load (input frame rate the ECU handles; where udp_multicast
 drops), flood (plant + ECU + a node flooding EngineData with valid CRCs at 10k frames/s: tick
 overruns not starved, starts reported, none learned; tools/bench/flood.py), decode (tools.decode vs a per-frame can.LogReader + decode_message + csv script vs
 ``cantools decode``, on a generated candump log), analysis (a long log with many starts),
@@ -315,6 +318,10 @@ def table(r: dict, cfg: dict) -> str:
         x = an["analysis"]
         row("analysis", f"{an['tool']}", f"{an['starts']} starts: {x['wall_s']} s, {an['s_per_start']} s/start, "
             f"peak RSS {x['max_rss_mb']} MB, {x.get('reports')} reports")
+        if an.get("cpu_ms_per_added_start") is not None:
+            row("analysis", "CPU per start: the whole run / beyond a 1-start log's run (the fixed cost)",
+                f"{an['cpu_ms_per_start']} / {an['cpu_ms_per_added_start']} ms "
+                f"({an['cpu_s_one_start_log']:.2f} s for the 1-start log)")
         row("analysis", "python -m plant --log (writing that log)", f"{an['plant_log']['wall_s']} s for {an['log_frames']:,} frames")
     st = r.get("store", {})
     if "write_wall_ms" in st:

@@ -121,6 +121,9 @@ def targets(r: dict, cfg: dict) -> list[dict]:
         v is not None and v <= 1.15, small_run_judges=False)
     v = sizes[-1]["worker_cpu_ms_per_start"] if sizes else None
     add("fleet worker CPU per start <= 15 ms (issue 18)", v, v is not None and v <= 15)
+    v = get(r, "analysis", "cpu_ms_per_added_start")
+    add("tools.analyze CPU per start <= 15 ms (beyond a 1-start log's run; issue 18)", v,
+        v is not None and v <= 15, small_run_judges=False)     # quick: 2 starts, the fixed cost's noise
     return out
 
 
