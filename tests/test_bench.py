@@ -35,6 +35,7 @@ def test_quick_bench_emits_json(tmp_path):
     assert {"default_blas_threads_ms", "default_blas_threads_thread_ms"} <= set(res["ecu"]["model_switch"])
     meta = res["meta"]          # what the figures were measured on
     assert len(meta["load_avg_start"]) == 3 and len(meta["load_avg_end"]) == 3
+    assert meta["steal_pct"] is None or 0.0 <= meta["steal_pct"] <= 100.0
     machine = meta["machine"]
     assert machine["logical_cores"] >= 1 and machine["python"] == ".".join(map(str, sys.version_info[:3]))
     assert machine["numpy"] and machine["python_can"] and machine["command"].endswith("--json " + str(out))
@@ -128,3 +129,13 @@ def test_cpu_model_from_cpuinfo():
     from tools.bench.machine import cpu_model
     assert cpu_model("processor\t: 0\nmodel name\t: AMD  EPYC 7B13\nflags\t: x\n") == "AMD EPYC 7B13"
     assert cpu_model("processor\t: 0\nBogoMIPS\t: 50.00\n") is None
+
+
+def test_steal_share_from_two_proc_stat_samples():
+    from tools.bench.machine import cpu_times, steal_pct
+    a = {"busy": 100, "idle": 800, "steal": 100}
+    b = {"busy": 300, "idle": 1500, "steal": 200}
+    assert steal_pct(a, b) == 10.0        # 100 of 1,000 ticks
+    assert steal_pct(None, b) is None and steal_pct(a, a) is None
+    now = cpu_times()
+    assert now is None or set(now) == {"busy", "idle", "steal"}

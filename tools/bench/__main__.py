@@ -176,6 +176,9 @@ def table(r: dict, cfg: dict) -> str:
         f"numpy {mach.get('numpy')}; load average at start / end",
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_start', ()))} / "
         f"{' '.join(f'{x:.2f}' for x in m.get('load_avg_end', ()))}")
+    if m.get("steal_pct") is not None:
+        row("machine", "CPU time stolen by the hypervisor over the whole run (/proc/stat steal; no guest "
+            "scheduling class gets it back)", f"{m['steal_pct']} %")
 
     for key, res in r.items():
         if isinstance(res, dict) and ("error" in res or "skipped" in res) and key in SECTIONS:
@@ -238,9 +241,10 @@ def table(r: dict, cfg: dict) -> str:
         s = b.get("ecu_stopped") or {}
         row("bus", "live ECU ticks / overruns / tick wall p99 / max",
             f"{s.get('ticks')} / {s.get('overruns')} / {_f(s.get('tick_ms_p99'), ' ms')} / {_f(s.get('tick_ms_max'), ' ms')}")
-        row("bus", "ECU's own view: wake-up after deadline p99 / max; send after send point p99 / max",
+        row("bus", "ECU's own view: wake-up after deadline p99 / max; send after send point p99 / max; steal",
             f"{_f(s.get('wake_late_ms_p99'), '', 3)} / {_f(s.get('wake_late_ms_max'), ' ms', 3)}; "
-            f"{_f(s.get('send_late_ms_p99'), '', 3)} / {_f(s.get('send_late_ms_max'), ' ms', 3)}")
+            f"{_f(s.get('send_late_ms_p99'), '', 3)} / {_f(s.get('send_late_ms_max'), ' ms', 3)}; "
+            f"{_f(b.get('steal_pct'), ' %', 2)}")
         d = b.get("default_scheduler") or {}
         for name in ("EcuTorqueEstimate", "EcuStatus"):
             t = (d.get("timing") or {}).get(name)
@@ -410,7 +414,9 @@ def main(argv=None) -> int:
     cfg = _config(args)
     tmp = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_"))
     tmp.mkdir(parents=True, exist_ok=True)
+    from tools.bench.machine import cpu_times, steal_pct
     results = {"meta": _meta(args, cfg)}
+    cpu_start = cpu_times()
     runners = {"plant": run_plant, "ecu": run_ecu, "bus": run_bus, "live": run_live, "load": run_load,
                "flood": run_flood,
                "decode": run_decode, "analysis": run_analysis, "store": run_store,
@@ -436,6 +442,7 @@ def main(argv=None) -> int:
         if not args.keep:
             shutil.rmtree(tmp, ignore_errors=True)
     results["meta"]["load_avg_end"] = os.getloadavg()
+    results["meta"]["steal_pct"] = steal_pct(cpu_start, cpu_times())
     results["targets"] = targets(results, cfg)
     text = table(results, cfg)
     print(text)

@@ -36,6 +36,7 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
     """Listener, ECU and plant for ``seconds``: output timing of both, start-up, ECU memory;
     ``ecu_args``/``plant_args``: extra command-line options of each."""
     from tools.bench.bus import timing
+    from tools.bench.machine import cpu_times, steal_pct
 
     group = unique_group()
     tmp = Path(tempfile.mkdtemp(prefix="bench_bus_"))
@@ -56,7 +57,9 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
         procs.append(plant)
         plant.wait_for("ready", 60)
         t_plant_ready = time.time()
+        cpu0 = cpu_times()
         time.sleep(seconds)
+        steal = steal_pct(cpu0, cpu_times())
         rss = _vm_hwm_mb(ecu.popen.pid)
         plant.stop()
         ecu.stop()
@@ -68,7 +71,7 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
         t_from = t[ids == 0x100].min() if (ids == 0x100).any() else t_plant
         t_to = t[ids == 0x100].max() if (ids == 0x100).any() else t.max()
         keep = (t >= t_from) & (t <= t_to)
-        return {"seconds": seconds, "timing": timing(t[keep], ids[keep]),
+        return {"seconds": seconds, "timing": timing(t[keep], ids[keep]), "steal_pct": steal,
                 "ecu_args": list(ecu_args), "ecu_timing": ecu_ready.get("timing"),
                 "analysis_ms": [e.get("analysis_ms") for e in ecu.of_kind("report") if e.get("analysis_ms") is not None],
                 "ecu_warnings": [ln for ln in ecu.stderr_lines if ln.startswith("warning:")],

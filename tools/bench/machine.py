@@ -63,3 +63,25 @@ def describe(argv: list[str]) -> dict:
             "python": platform.python_version(), "numpy": _version("numpy"), "scipy": _version("scipy"),
             "python_can": _version("python-can"), "git": git_commit(),
             "command": " ".join(["python -m tools.bench", *argv]), "executable": sys.executable}
+
+
+def cpu_times() -> dict | None:
+    """The machine's CPU time so far by kind (/proc/stat's first line, clock ticks): busy
+    (user+nice+system+irq+softirq), idle (idle+iowait) and steal (time a hypervisor ran
+    something else while this machine's vCPUs wanted to run: no scheduling class inside the
+    guest, SCHED_FIFO included, gets it back); None where there is no /proc/stat."""
+    fields = _read("/proc/stat").splitlines()[:1]
+    if not fields or not fields[0].startswith("cpu "):
+        return None
+    v = [int(x) for x in fields[0].split()[1:]]
+    v += [0] * (8 - len(v))
+    return {"busy": v[0] + v[1] + v[2] + v[5] + v[6], "idle": v[3] + v[4], "steal": v[7]}
+
+
+def steal_pct(before: dict | None, after: dict | None) -> float | None:
+    """Steal as a share of all CPU time between two cpu_times() (%, 2 decimals)."""
+    if not before or not after:
+        return None
+    d = {k: after[k] - before[k] for k in before}
+    total = sum(d.values())
+    return round(100.0 * d["steal"] / total, 2) if total > 0 else None
