@@ -238,9 +238,7 @@ class InputDecoder:
             step = 1 + stream.counter.last_lost
         elif status is _OK:
             step = 1
-        values = stream.read(data) if stream.read is not None else None     # (_decode's fast path)
-        if values is None:
-            values = self._decode(stream, data)
+        values = self._decode(stream, data)
         if values is None:
             stream.counter.last_counter = previous
             self._reject("decode")

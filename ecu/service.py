@@ -115,7 +115,7 @@ class EcuService:
         # kept the ECU off the CPU) to this, so that the estimator and the sends still fit
         self.drain_budget_s = None
         self.drain_deferred = 0
-        self._clock, self._sleep = time.monotonic, time.sleep     # run() sets the ones it uses
+        self._clock = time.monotonic             # run() sets the one it uses
         self._wait = DeadlineWait(spin_s=0.0)    # run() sets the one it uses (sleep, then spin)
         self.waited_s = 0.0                      # the last tick's wait for its send point
         self.send_late_s: list[float] = []       # each cyclic send's time after its send point
@@ -361,7 +361,7 @@ class EcuService:
         """The tick loop until stopped; `spin_s`: the send point's wait spins its last this many
         seconds (0: sleep only); `quiet_gc`: the garbage collector runs only after the sends."""
         self.rx_clock = rx_clock
-        self._clock, self._sleep = clock, sleep
+        self._clock = clock
         self._wait = DeadlineWait(clock, sleep, spin_s)
         self.drain_budget_s = DRAIN_BUDGET * self.tick_s
         if quiet_gc:

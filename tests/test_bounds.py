@@ -134,6 +134,17 @@ FOREIGN = ROOT.parent / "shared" / "foreign-sim"
 HUGE_INT = "9" * 4000                   # a JSON integer beyond any float
 
 
+def _load_error(load, error, path, text: str, name: str) -> str:
+    """Write `text` to `path`, load it: the `error` raised, its message one short line that
+    starts with the file and the parameter's name."""
+    path.write_text(text)
+    with pytest.raises(error) as info:
+        load(path)
+    msg = str(info.value)
+    assert msg.startswith(f"{path}: {name}") and len(msg) < 200, msg
+    return msg
+
+
 @pytest.mark.parametrize("key,text", [
     ("keq", "5e-324"), ("keq", "1e308"), ("keq", HUGE_INT), ("keq", "5"),
     ("gear_ratio", "100"), ("inertia_isg", "1e-9"), ("inertia_ice", "50"), ("backlash_angle", "1.0"),
@@ -144,11 +155,7 @@ def test_ecu_parameter_outside_its_range_names_file_key_value_and_range(tmp_path
     from ecu.model import ModelError, load_model
 
     path = tmp_path / "model.json"
-    path.write_text(f'{{"{key}": {text}}}')
-    with pytest.raises(ModelError) as info:
-        load_model(path)
-    msg = str(info.value)
-    assert msg.startswith(f"{path}: {key}") and len(msg) < 200, msg
+    msg = _load_error(load_model, ModelError, path, f'{{"{key}": {text}}}', key)
     assert (f"= {float(text):.10g} is outside its physical range" in msg) or "beyond any float" in msg, msg
 
 
@@ -179,11 +186,7 @@ def test_plant_parameter_outside_its_range_is_one_error_line(tmp_path, section, 
     from plant.params import ParamsError, load_params
 
     path = tmp_path / "plant.json"
-    path.write_text(f'{{"{section}": {{"{key}": {value}}}}}')
-    with pytest.raises(ParamsError) as info:
-        load_params(path)
-    msg = str(info.value)
-    assert msg.startswith(f"{path}: {section}.{key}") and len(msg) < 200, msg
+    msg = _load_error(load_params, ParamsError, path, f'{{"{section}": {{"{key}": {value}}}}}', f"{section}.{key}")
     assert "physical range" in msg or "beyond any float" in msg, msg
     proc = subprocess.run([sys.executable, "-m", "plant", "--params", str(path), "--log", str(tmp_path / "x.log")],
                           cwd=ROOT, capture_output=True, text=True, timeout=60)

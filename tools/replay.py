@@ -220,7 +220,7 @@ class Analyzer:
         # other IDs (PlantTruth, the ECU's outputs) are counted as the decoder would, unread
         svc = self.service = EcuService(bus, self.pipe, db=self.db, tick_s=self.tick_s, emit=self._emit,
                                         cyclic_output=False)
-        ignored, counts = frozenset(svc.decoder.ignored_ids), svc.decoder.counts
+        ignored, counts = svc.decoder.ignored_ids, svc.decoder.counts
         t0, k, idle, busy = None, 0, 0, False
         tick_s = self.tick_s
         next_tick = None                     # t0 + (k + 0.5)·tick: drains the frames stamped up to it
