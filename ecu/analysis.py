@@ -25,7 +25,7 @@ class AnalysisConfig:
     f_min_hz: float = 5.0
     f_max_hz: float = 30.0            # drivetrain modes lie in 5…25 Hz; capped at 0.74 × Nyquist too
     learn_interval_s: float = 0.01     # faster inputs are block-averaged to this (exact for means)
-    # the CWT's input is decimated (zero-phase FIR low-pass, scipy.signal.decimate) by the largest
+    # the CWT's input is decimated (zero-phase FIR low-pass, decimate_fir) by the largest
     # integer q with fs/q >= this: the search band ends at f_max_hz (30 Hz), 200 Hz samples it 6.7x
     # over, and the report validates the CWT at 50-200 Hz; above it the transform's cost grows as
     # N log N with nothing in the band (1 kHz input: CWT 4.2 of the analysis's 6 ms in-process,
@@ -376,16 +376,35 @@ def _ice_from_peak(lr: LearningResult, f_peak: float, config: AnalysisConfig) ->
                           std, lr.rows_isg, 0, lr.condition, "resonance peak")
 
 
+def decimation_filter(q: int) -> np.ndarray:
+    """The low-pass FIR of scipy.signal.decimate(x, q, ftype="fir"): 20q + 1 taps, a Hamming-
+    windowed sinc with its cut-off at the new Nyquist frequency, unit gain at DC
+    (firwin(20q + 1, 1/q, window="hamming"))."""
+    m = np.arange(20 * q + 1) - 10 * q
+    h = np.sinc(m / q) / q * np.hamming(20 * q + 1)
+    return h / h.sum()
+
+
+def decimate_fir(x: np.ndarray, q: int) -> np.ndarray:
+    """x low-passed by decimation_filter(q) with its delay (10q samples) taken out, kept at the
+    samples 0, q, 2q, …: y[k] = Σ_j h[j]·x[kq + 10q − j], zeros beyond the ends — what
+    scipy.signal.decimate(x, q, ftype="fir", zero_phase=True) returns (its resample_poly; equal
+    to 1e-15, tests/test_cwt.py).  numpy only: importing scipy.signal costs 0.5-1.4 s on this
+    machine, and the live ECU paid it in the tick of its first 1 kHz start (a 731 ms tick, 36
+    cyclic slots skipped)."""
+    h = decimation_filter(q)
+    return np.convolve(np.asarray(x, dtype=float), h)[10 * q::q][:-(-len(x) // q)]
+
+
 def cwt_input(torque, excitation_hz, fs: float, max_rate_hz: float | None):
     """(torque, excitation_hz, fs) decimated by q = floor(fs / max_rate_hz) where q >= 2: the
-    torque through scipy.signal.decimate's zero-phase FIR low-pass (order 20q, Hamming; flat in
-    the search band, which ends far below the new Nyquist frequency), the excitation (a smooth
+    torque through decimate_fir's zero-phase FIR low-pass (order 20q, Hamming; flat in the
+    search band, which ends far below the new Nyquist frequency), the excitation (a smooth
     per-sample frequency) sampled at the same instants 0, q, 2q, ...; else as they are."""
     q = int(fs // max_rate_hz) if max_rate_hz else 1
     if q < 2 or len(torque) < 8 * q:
         return torque, excitation_hz, fs
-    from scipy.signal import decimate
-    torque = decimate(np.asarray(torque, dtype=float), q, ftype="fir", zero_phase=True)
+    torque = decimate_fir(torque, q)
     if excitation_hz is not None:
         excitation_hz = np.asarray(excitation_hz, dtype=float)[::q][:len(torque)]
     return torque, excitation_hz, fs / q

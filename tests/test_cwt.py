@@ -346,3 +346,24 @@ def test_cwt_input_decimates_fast_inputs_and_keeps_the_peak():
     dec = find_resonance(y, fs_out, f_min=5.0, f_max=30.0)
     assert dec.frequency_hz == pytest.approx(full.frequency_hz, rel=2e-3)
     assert dec.amplitude == pytest.approx(full.amplitude, rel=1e-2)
+
+
+def test_decimate_fir_is_scipy_decimate_without_importing_it():
+    """ecu.analysis.decimate_fir equals scipy.signal.decimate(x, q, ftype="fir", zero_phase=True)
+    to rounding, for even and odd lengths; and the live ECU's 1 kHz analysis path (cwt_input)
+    leaves scipy.signal unimported (its import alone took 0.5-1.4 s, inside a tick)."""
+    from scipy.signal import decimate
+
+    from ecu.analysis import decimate_fir
+    rng = np.random.default_rng(5)
+    for q in (2, 3, 5, 10):
+        for n in (8 * q, 1200, 1201, 1999):
+            x = np.cumsum(rng.standard_normal(n))
+            ref = decimate(x, q, ftype="fir", zero_phase=True)
+            got = decimate_fir(x, q)
+            assert got.shape == ref.shape
+            assert np.max(np.abs(got - ref)) <= 1e-12 * np.max(np.abs(ref))
+    code = ("import sys, numpy as np; from ecu.analysis import cwt_input; "
+            "cwt_input(np.sin(np.arange(1200) / 9.0), None, 1000.0, 200.0); "
+            "assert 'scipy.signal' not in sys.modules, 'scipy.signal imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])
