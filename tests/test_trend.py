@@ -49,14 +49,18 @@ def test_trend_flags_exactly_the_ageing_and_stepped_vehicles(fleet):
 
 
 def test_slopes_lie_within_their_sigma_of_the_truth(fleet):
-    _, truth, _, result = fleet
+    """Every quantity against its truth: the plant's (truth.json) and, for the resonance, the
+    trend of the CWT peak of the plant's true torque (generate.table_truth_slopes)."""
+    _, truth, rows, result = fleet
+    resonance_truth = generate.table_truth_slopes(rows)
     z = []
     for v, e in result["vehicles"].items():
-        for q in ("keq", "natural_frequency_hz", "damping_ratio"):    # the resonance (CWT peak) is biased
+        true = {**truth["vehicles"][v]["slopes_per_1000_starts"], **resonance_truth[v]}
+        for q in trend.QUANTITIES:
             s = e["slopes"][q]
-            z.append((s["per_1000_starts"] - truth["vehicles"][v]["slopes_per_1000_starts"][q]) / s["sigma"])
+            z.append((s["per_1000_starts"] - true[q]) / s["sigma"])
     z = np.abs(z)
-    # the target is 2σ; with 15 comparisons one beyond 2σ is what a true σ gives (P ≈ 0.36)
+    # the target is 2σ; of 20 comparisons, 3 or more beyond 2σ has P ≈ 0.06 for a true σ
     assert np.all(z < 3.0) and np.sum(z > 2.0) <= 2, np.round(z, 2)
 
 

@@ -13,8 +13,15 @@ stay as built.  Day d is one `python -m plant --log` run (--first-start (d−1)�
 ISG disturbance, its own seed), run in parallel: OUT_DIR/<vehicle>/dayNN.log with the plant's
 per-start truth beside it (dayNN.log.truth.json).  OUT_DIR/truth.json holds, per vehicle: kind
 (ageing | step | none), the wear/step options, step_at (start index), the drivetrain factors,
-n_starts and, per trended quantity, the true slope per 1000 starts (least squares of the true
-per-start values on the start index, with a step term for a stepped vehicle) and the step size.
+n_starts and, per quantity the plant knows (TRUTH_OF: natural frequency, Keq, damping ratio, and
+the damper mode's damped frequency for reference), the true slope per 1000 starts (least squares
+of the true per-start values on the start index, with a step term for a stepped vehicle) and the
+step size.  The resonance's truth is not the plant's to know (``table_truth_slopes``): the
+resonance is the CWT peak of the damper torque during a start, its truth the same CWT of the
+plant's true torque, which the fleet table has per start (truth.resonance_frequency_hz); that
+peak falls on the damper mode (~14.5 Hz) or on a forced response near 13 Hz, in a share of the
+starts that grows as the mode nears 13 Hz, so its trend is not the mode's (the nominal
+drivetrain: 0.49 Hz per Hz of the mode from 14.5 to 13.45 Hz).
 Exit status 0; bad options: one ``error:`` line, exit 2.
 """
 from __future__ import annotations
@@ -23,6 +30,7 @@ import argparse
 import concurrent.futures
 import contextlib
 import json
+import math
 import os
 import sys
 from dataclasses import asdict, replace
@@ -33,9 +41,12 @@ import numpy as np
 from dbc.cli import prog
 from dbc.errors import UsageError
 
-# quantity in the analysis rows → the plant truth that it estimates (plant.wear.start_truth)
-TRUTH_OF = {"natural_frequency_hz": "natural_frequency_hz", "resonance_frequency_hz": "mode_damped_frequency_hz",
-            "keq": "keq", "damping_ratio": "damping_ratio"}
+# quantity in the analysis rows → the plant truth that it estimates (plant.wear.start_truth); the
+# damper mode's damped frequency as itself: it is not what the resonance estimates
+TRUTH_OF = {"natural_frequency_hz": "natural_frequency_hz", "keq": "keq", "damping_ratio": "damping_ratio",
+            "mode_damped_frequency_hz": "mode_damped_frequency_hz"}
+# quantity → the fleet table's column of its per-start truth (tools.analyze's truth block)
+TABLE_TRUTH_OF = {"resonance_frequency_hz": "truth.resonance_frequency_hz"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -162,6 +173,19 @@ def true_slopes(starts: list[dict], step_at: int | None) -> tuple[dict, dict]:
     return slopes, steps
 
 
+def table_truth_slopes(rows: list[dict]) -> dict:
+    """{vehicle: {quantity: true slope per 1000 starts}} of the TABLE_TRUTH_OF quantities, from the
+    fleet table's rows: tools.fleet.trend's own fit (Theil–Sen; about the step it finds, within
+    each segment) of the per-start truth column in place of the estimate.  That truth varies from
+    start to start as the estimate does (the peak's two modes), so both are fitted alike: a least-
+    squares slope of the same bimodal values differs from Theil–Sen's by about one σ."""
+    from tools.fleet import trend
+    as_truth = [{**r, **{q: r.get(column, math.nan) for q, column in TABLE_TRUTH_OF.items()}} for r in rows]
+    vehicles = trend.analyse(as_truth)["vehicles"]
+    return {v: {q: e["slopes"][q]["per_1000_starts"] for q in TABLE_TRUTH_OF if q in e["slopes"]}
+            for v, e in vehicles.items()}
+
+
 def generate(args) -> dict:
     """Write the fleet and truth.json; returns the truth document."""
     from plant.params import Drivetrain
@@ -203,7 +227,7 @@ def generate(args) -> dict:
             starts += truth["starts"]
         v["slopes_per_1000_starts"], v["step_size"] = true_slopes(starts, v["step_at"])
     document = {"seed": args.seed, "days": args.days, "starts_per_day": args.starts_per_day,
-                "quantities": TRUTH_OF, "vehicles": vehicles}
+                "quantities": TRUTH_OF, "table_quantities": TABLE_TRUTH_OF, "vehicles": vehicles}
     (out / "truth.json").write_text(json.dumps(document, indent=1), encoding="utf-8")
     return document
 

@@ -32,6 +32,18 @@ False alarms: 4 quantities × 2 tests per vehicle share the per-vehicle rate α 
 has at least one false flag with probability ≤ V·α (both stated in the result).  Measured on
 300 simulated vehicles of AR(1) noise (ρ 0, 0.15, 0.3; 36, 60, 200 starts) at α = 0.05: 2.3-4.3 %
 of them flagged.
+
+Slopes against the truth (tools.fleet.generate, 3 fleets of 20 vehicles × 60 starts, seeds 0-2:
+15 ageing, 3 stepped, 42 unchanged; 0 false flags): z = (slope − truth)/σ within ±2 for the
+natural frequency 59/60, Keq 57/60, damping ratio 57/60 (rms z 0.94, 1.11, 0.90) and the
+resonance 60/60 (rms 0.53) against its truth, the trend of the CWT peak of the plant's true
+torque (generate.table_truth_slopes), which shares the estimate's start-to-start scatter.  The
+resonance's σ holds for its bimodal scatter: on the 42 unchanged vehicles (true slope 0) its z
+has rms 0.99, 41/42 within ±2.  Against the damper mode's frequency the resonance is within 2σ
+for only 8 of the 15 ageing vehicles (max 4.6σ), the true torque's CWT peak for 10 (max 6.1σ):
+the peak falls on the mode or on a forced response near 13 Hz, in a share that moves with the
+wear.  A log's first start peaks ~0.7 Hz higher (true torque too), which tilts the resonance of
+a life of 3 logs by about −1 per 1000 starts (mean z −0.40 on the unchanged vehicles).
 """
 from __future__ import annotations
 
