@@ -18,10 +18,12 @@ the damper mode's damped frequency for reference), the true slope per 1000 start
 of the true per-start values on the start index, with a step term for a stepped vehicle) and the
 step size.  The resonance's truth is not the plant's to know (``table_truth_slopes``): the
 resonance is the CWT peak of the damper torque during a start, its truth the same CWT of the
-plant's true torque, which the fleet table has per start (truth.resonance_frequency_hz); that
-peak falls on the damper mode (~14.5 Hz) or on a forced response near 13 Hz, in a share of the
-starts that grows as the mode nears 13 Hz, so its trend is not the mode's (the nominal
-drivetrain: 0.49 Hz per Hz of the mode from 14.5 to 13.45 Hz).
+plant's true torque, which the fleet table has per start (truth.resonance_frequency_hz).  That
+peak depends on the crank angle a start begins at (the nominal drivetrain without noise: 14.3-15.3
+Hz from 0 to 101°, 11.7-13.0 Hz from 112 to 169°, period 180°; a start begins where the last one
+stopped, a log's first at the scenario's 0.3 rad), so it is bimodal, and its mean moves with
+the wear at another rate than the mode (nominal drivetrain, 39 starts per Keq from 100 to 86 %:
+0.49 Hz per Hz of the mode's damped frequency from 14.5 to 13.45 Hz).
 Exit status 0; bad options: one ``error:`` line, exit 2.
 """
 from __future__ import annotations

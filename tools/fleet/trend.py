@@ -41,9 +41,10 @@ torque (generate.table_truth_slopes), which shares the estimate's start-to-start
 resonance's σ holds for its bimodal scatter: on the 42 unchanged vehicles (true slope 0) its z
 has rms 0.99, 41/42 within ±2.  Against the damper mode's frequency the resonance is within 2σ
 for only 8 of the 15 ageing vehicles (max 4.6σ), the true torque's CWT peak for 10 (max 6.1σ):
-the peak falls on the mode or on a forced response near 13 Hz, in a share that moves with the
-wear.  A log's first start peaks ~0.7 Hz higher (true torque too), which tilts the resonance of
-a life of 3 logs by about −1 per 1000 starts (mean z −0.40 on the unchanged vehicles).
+the peak lies above or below the mode by the crank angle the start begins at, in shares that
+move with the wear.  A log's first start begins at a fixed angle and peaks ~0.7 Hz higher (the
+true torque's too), which tilts the resonance of a life of 3 logs by about −1 per 1000 starts
+(mean z −0.40 on the unchanged vehicles).
 """
 from __future__ import annotations
 
