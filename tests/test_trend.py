@@ -137,6 +137,23 @@ def test_vehicle_classification_on_synthetic_rows():
     assert abs(worn["per_1000_starts"] - -4500.0) < 3 * worn["sigma"]
 
 
+def test_table_truth_slopes_fit_the_truth_column_as_the_estimate():
+    """The resonance's truth: the trend's own fit of the table's truth column (rows without it
+    skipped), so a truth equal to the estimate has the estimate's slope."""
+    rng = np.random.default_rng(4)
+    x = np.arange(60)
+    rows = _rows("worn", 1500.0 + 15.0 * rng.standard_normal(60) - 3.0 * x)
+    for r in rows:
+        r["truth.resonance_frequency_hz"] = r["resonance_frequency_hz"] + 0.5
+    rows[7]["truth.resonance_frequency_hz"] = None
+    rows += _rows("no truth", 1500.0 + 15.0 * rng.standard_normal(60))
+    slopes = generate.table_truth_slopes(rows)
+    estimate = trend.analyse(rows)["vehicles"]["worn"]["slopes"]["resonance_frequency_hz"]["per_1000_starts"]
+    assert slopes["worn"]["resonance_frequency_hz"] == pytest.approx(estimate, rel=0.02)
+    assert slopes["worn"]["resonance_frequency_hz"] == pytest.approx(-6000.0, rel=0.05)   # 2nd quantity: −3·2 per start
+    assert slopes["no truth"] == {}
+
+
 def test_rows_as_a_table_reader_gives_them_back():
     """NaN for no error, numpy bools and floats (Parquet through pandas), "True" strings (CSV)."""
     rng = np.random.default_rng(9)

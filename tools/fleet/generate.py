@@ -180,7 +180,7 @@ def table_truth_slopes(rows: list[dict]) -> dict:
     fleet table's rows: tools.fleet.trend's own fit (Theil–Sen; about the step it finds, within
     each segment) of the per-start truth column in place of the estimate.  That truth varies from
     start to start as the estimate does (the peak's two modes), so both are fitted alike: a least-
-    squares slope of the same bimodal values differs from Theil–Sen's by about one σ."""
+    squares slope of the same bimodal values differs from Theil–Sen's by 1.5 σ rms (60 vehicles)."""
     from tools.fleet import trend
     as_truth = [{**r, **{q: r.get(column, math.nan) for q, column in TABLE_TRUTH_OF.items()}} for r in rows]
     vehicles = trend.analyse(as_truth)["vehicles"]
