@@ -50,7 +50,9 @@ def test_trend_flags_exactly_the_ageing_and_stepped_vehicles(fleet):
 
 def test_slopes_lie_within_their_sigma_of_the_truth(fleet):
     """Every quantity against its truth: the plant's (truth.json) and, for the resonance, the
-    trend of the CWT peak of the plant's true torque (generate.table_truth_slopes)."""
+    trend of the CWT peak of the plant's true torque (generate.table_truth_slopes), which shares
+    the estimate's start-to-start scatter; where the drivetrain does not wear (unchanged and
+    stepped vehicles) the resonance's expected slope, 0, too: that checks its σ."""
     _, truth, rows, result = fleet
     resonance_truth = generate.table_truth_slopes(rows)
     z = []
@@ -59,8 +61,11 @@ def test_slopes_lie_within_their_sigma_of_the_truth(fleet):
         for q in trend.QUANTITIES:
             s = e["slopes"][q]
             z.append((s["per_1000_starts"] - true[q]) / s["sigma"])
+        if truth["vehicles"][v]["kind"] != "ageing":
+            s = e["slopes"]["resonance_frequency_hz"]
+            z.append(s["per_1000_starts"] / s["sigma"])
     z = np.abs(z)
-    # the target is 2σ; of 20 comparisons, 3 or more beyond 2σ has P ≈ 0.06 for a true σ
+    # the target is 2σ; of 23 comparisons, 3 or more beyond 2σ has P ≈ 0.08 for a true σ
     assert np.all(z < 3.0) and np.sum(z > 2.0) <= 2, np.round(z, 2)
 
 
