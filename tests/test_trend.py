@@ -144,7 +144,7 @@ def test_vehicle_classification_on_synthetic_rows():
 
 def test_table_truth_slopes_fit_the_truth_column_as_the_estimate():
     """The resonance's truth: the trend's own fit of the table's truth column (rows without it
-    skipped), so a truth equal to the estimate has the estimate's slope."""
+    skipped), so a truth that is the estimate plus a constant has the estimate's slope."""
     rng = np.random.default_rng(4)
     x = np.arange(60)
     rows = _rows("worn", 1500.0 + 15.0 * rng.standard_normal(60) - 3.0 * x)
