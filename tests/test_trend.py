@@ -49,14 +49,23 @@ def test_trend_flags_exactly_the_ageing_and_stepped_vehicles(fleet):
 
 
 def test_slopes_lie_within_their_sigma_of_the_truth(fleet):
-    _, truth, _, result = fleet
+    """Every quantity against its truth: the plant's (truth.json) and, for the resonance, the
+    trend of the CWT peak of the plant's true torque (generate.table_truth_slopes), which shares
+    the estimate's start-to-start scatter; where the drivetrain does not wear (unchanged and
+    stepped vehicles) the resonance's expected slope, 0, too: that checks its σ."""
+    _, truth, rows, result = fleet
+    resonance_truth = generate.table_truth_slopes(rows)
     z = []
     for v, e in result["vehicles"].items():
-        for q in ("keq", "natural_frequency_hz", "damping_ratio"):    # the resonance (CWT peak) is biased
+        true = {**truth["vehicles"][v]["slopes_per_1000_starts"], **resonance_truth[v]}
+        for q in trend.QUANTITIES:
             s = e["slopes"][q]
-            z.append((s["per_1000_starts"] - truth["vehicles"][v]["slopes_per_1000_starts"][q]) / s["sigma"])
+            z.append((s["per_1000_starts"] - true[q]) / s["sigma"])
+        if truth["vehicles"][v]["kind"] != "ageing":
+            s = e["slopes"]["resonance_frequency_hz"]
+            z.append(s["per_1000_starts"] / s["sigma"])
     z = np.abs(z)
-    # the target is 2σ; with 15 comparisons one beyond 2σ is what a true σ gives (P ≈ 0.36)
+    # the target is 2σ; of 23 comparisons, 3 or more beyond 2σ has P ≈ 0.08 for a true σ
     assert np.all(z < 3.0) and np.sum(z > 2.0) <= 2, np.round(z, 2)
 
 
@@ -131,6 +140,23 @@ def test_vehicle_classification_on_synthetic_rows():
     assert v["broken"]["n_failed_logs"] == 1 and result["counts"]["skipped"] == 10
     worn = v["worn"]["slopes"]["keq"]          # keq is the third quantity: −1.5·3 per start
     assert abs(worn["per_1000_starts"] - -4500.0) < 3 * worn["sigma"]
+
+
+def test_table_truth_slopes_fit_the_truth_column_as_the_estimate():
+    """The resonance's truth: the trend's own fit of the table's truth column (rows without it
+    skipped), so a truth that is the estimate plus a constant has the estimate's slope."""
+    rng = np.random.default_rng(4)
+    x = np.arange(60)
+    rows = _rows("worn", 1500.0 + 15.0 * rng.standard_normal(60) - 3.0 * x)
+    for r in rows:
+        r["truth.resonance_frequency_hz"] = r["resonance_frequency_hz"] + 0.5
+    rows[7]["truth.resonance_frequency_hz"] = None
+    rows += _rows("no truth", 1500.0 + 15.0 * rng.standard_normal(60))
+    slopes = generate.table_truth_slopes(rows)
+    estimate = trend.analyse(rows)["vehicles"]["worn"]["slopes"]["resonance_frequency_hz"]["per_1000_starts"]
+    assert slopes["worn"]["resonance_frequency_hz"] == pytest.approx(estimate, rel=0.02)
+    assert slopes["worn"]["resonance_frequency_hz"] == pytest.approx(-6000.0, rel=0.05)   # 2nd quantity: −3·2 per start
+    assert slopes["no truth"] == {}
 
 
 def test_rows_as_a_table_reader_gives_them_back():
