@@ -42,6 +42,12 @@ class AnalysisConfig:
     # natural frequency 0.82/2.89 %, 120 of 120); 25 N·m Keq 1.07 % (the rows by the lash pull
     # Keq down); 60: 0.62; 80: Keq 0.48/1.36, J_ISG 0.43/0.86, natural frequency 0.35/0.92 %
     # (noisy J_ISG 1.56, Keq 1.79, natural frequency 0.85/3.36 %); 100: J_ISG noisy 1.66 %.
+    # Without backlash in the design data (backlash_angle 0, the piecewise chain) there is no flank
+    # and the threshold does not apply: every unfired row enters, both damper stages either way
+    # round (learn()).  foreign-sim, informed, the 8 drivetrains without lash among the 28 starts
+    # (the same for the others): mean |error| natural frequency 1.20 -> 0.92 %, Keq 2.19 -> 2.10,
+    # J_ISG 4.17 -> 3.82, J_ICE 3.89 -> 3.16 (the 20 Hz one's natural frequency 4.82 -> 0.03 %).
+    # The blind model's linear chain only assumes no lash (identify.py): it keeps the threshold.
     loaded_min_nm: float = 80.0
     fit_damping: bool = False
     # the damper's viscous torque C·θ̇ (design datum DrivetrainModel.damper_damping) as a known
@@ -209,6 +215,7 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
 
     th = std = cond = None
     previous = None
+    no_flank = model.backlash_angle == 0.0 and model.chain == "piecewise"
     for _ in range(6):
         shaft = ratio * (j_isg * dm_i - u)
         sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking
@@ -217,17 +224,23 @@ def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Lea
         rho = 1.0 / (keq_est * (1.0 / keq_est - 1.0 / k2 + 1.0 / k1))   # Keq₁/Keq₂
         # the stage at each sample instant, from the chain's elastic torque (the load less C·θ̇)
         elastic = load - sign * c_sample * (m_e - m_i / ratio)
-        stage2 = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]] > t_b
+        elastic_mid = np.r_[0.5 * (elastic[:-1] + elastic[1:]), elastic[-1]]
+        stage2 = np.abs(elastic_mid) > t_b
         share2, share1 = min(1.0, keq_est / k2) ** 2, min(1.0, rho * keq_est / k1) ** 2
         c_sample = c_design * np.where(stage2, share2, share1)
-        chain = (np.where(stage2, 1.0, rho), sign * np.where(stage2, t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
-        rows_isg = support_rows(unfired & (load > config.loaded_min_nm))
+        chain = (np.where(stage2, 1.0, rho),
+                 sign * np.where(stage2, np.sign(elastic_mid) * t_b * (1.0 - 1.0 / rho), 0.0) / ratio)
+        # no backlash in the design data: no flank to stay on, the chain law holds through zero
+        # torque (each stage by |T_el| against K1·θd, the kink with T_el's sign), so every unfired
+        # row enters (the note at AnalysisConfig.loaded_min_nm)
+        rows_isg = support_rows(unfired if no_flank else unfired & (load > config.loaded_min_nm))
         if previous is not None and np.array_equal(rows_isg, previous[0]) and np.array_equal(stage2, previous[1]):
             break
         previous = rows_isg, stage2
         if rows_isg.sum() < bounds.min_rows:
-            return LearningResult(False, f"too few loaded samples while cranking ({int(rows_isg.sum())} "
-                                         f"rows above {config.loaded_min_nm:g} N·m)")
+            return LearningResult(False, f"too few unfired samples while cranking ({int(rows_isg.sum())} rows)"
+                                  if no_flank else f"too few loaded samples while cranking ({int(rows_isg.sum())} "
+                                                   f"rows above {config.loaded_min_nm:g} N·m)")
         u_fit, (th, std, cond), n_isg, rejected = fit_isg(m_e, ratio, rows_isg, chain)
         if rejected is not None:
             return rejected

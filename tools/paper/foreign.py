@@ -46,8 +46,19 @@ KNOWN = (
     "than the MCU's (lower envelopes of the latencies 0.57 against 0.38 ms), which the timestamps cannot "
     "tell; 0.3 ms moves Keq by ~12 % on a 15 Hz drivetrain. With two senders the learning fits it and takes "
     "i from the speeds' ratio (the free α/β had absorbed part of the timing: i 0.17 % off, max 0.66); "
-    "`--no-estimate-timing` trusts the timestamps: informed Keq 3.52 %, J_ISG 4.31 %, natural 1.09 % instead of "
-    "2.19 / 4.17 / 1.20; blind Keq 3.76, J_ISG 3.24, natural 1.43 instead of 1.84 / 4.28 / 1.69.",
+    "`--no-estimate-timing` trusts the timestamps: informed Keq 3.30 %, J_ISG 4.03 %, natural 1.41 % instead of "
+    "2.10 / 3.82 / 0.92; blind Keq 3.76, J_ISG 3.24, natural 1.43 instead of 1.84 / 4.28 / 1.69. The fitted "
+    "timing is 0.17-0.22 ± 0.01 ms on the clean starts (the true offset, from the truth's latencies: 0.19 ms in "
+    "every log); where the data pin it down badly it is pulled towards 0 by its prior (the timestamps' spread), "
+    "and the natural frequency follows it: on the 20 Hz drivetrain without noise 0 / 0.19 / 0.33 ms give "
+    "−0.03 / −2.6 / −4.4 % (J_ISG −4.4 / +0.2 / +3.7 %), so J_ISG's reduction gap and the timing are not "
+    "separable from one start.",
+    "- **Noise, not the method, holds the rest**: noise-free copies of the 10 noisy logs (the truth's "
+    "expected frame values, re-encoded) give informed natural frequency 0.93 % mean over their 14 starts "
+    "(before the no-backlash rows below); the largest misses are noisy one-start logs.",
+    "- **No backlash in the design data, no flank rule**: without lash the chain law holds through zero "
+    "torque, so every unfired row enters the ISG fit (AnalysisConfig.loaded_min_nm's note): informed "
+    "natural frequency 1.20 → 0.92 %, Keq 2.19 → 2.10, J_ISG 4.17 → 3.82, J_ICE 3.89 → 3.16.",
     "- **The natural frequency's floor**: the 2-DOF model with the exact reduced parameters is 0.80 % "
     "(max 1.93) off the 6-DOF mode 2 on these starts.",
     "- **White speed noise** (0.2-1.0 rad/s per sample): its integral, the angle, random-walks, an "
