@@ -219,15 +219,66 @@ def test_the_cli_says_bad_input_on_one_line(fleet, tmp_path, capsys, monkeypatch
         assert len(err) == 1 and says in err[0], err
 
 
-def test_process_pool_and_dask_local_cluster_give_the_same_table(fleet, first):
+@pytest.fixture(scope="module")
+def dask_client():
+    """A LocalCluster of 2 (as tools.fleet makes it) whose scheduler gives each worker one task
+    at a time and calls a task bad at its worker's first death (the death test: no other task
+    dies beside the one that kills its worker)."""
     pytest.importorskip("distributed", reason="dask.distributed not installed (the fleet extra)")
-    from tools.fleet.engines import local_cluster
+    import dask
     import distributed
+    from tools.fleet.engines import local_cluster
+    with dask.config.set({"distributed.scheduler.worker-saturation": 1.0, "distributed.scheduler.allowed-failures": 0}):
+        with local_cluster(2) as cluster, distributed.Client(cluster) as client:
+            yield client
+
+
+def without_varying(rows):
+    return [{k: v for k, v in r.items() if k not in VARYING} for r in complete(rows)[1]]
+
+
+def test_process_pool_and_dask_local_cluster_give_the_same_table(fleet, first, dask_client):
     entries = fd.discover(fleet, fd.AnalysisOptions())
-    with local_cluster(2) as cluster, distributed.Client(cluster) as client:
-        rows = run_fleet(entries, None, "dask", client=client).rows
-    drop = lambda rs: [{k: v for k, v in r.items() if k not in VARYING} for r in complete(rs)[1]]
-    assert drop(rows) == drop(first[1])
+    assert without_varying(run_fleet(entries, None, "dask", client=dask_client).rows) == without_varying(first[1])
+
+
+@pytest.mark.parametrize("engine", ["pool", "dask"])
+def test_in_one_batch_a_corrupt_or_unreadable_log_is_that_logs_error_only(fleet, first, executor, dask_client,
+                                                                          tmp_path, engine):
+    from tools.fleet import engines
+    entries = fd.discover(fleet, fd.AnalysisOptions())           # broken.log.gz third of four
+    kw = dict(executor=executor) if engine == "pool" else dict(client=dask_client)
+    run = run_fleet(entries, None, engine, batch_size=len(entries), **kw)
+    assert without_varying(run.rows) == without_varying(first[1])
+    good, options = str(fleet / "veh_a" / "day1.log"), fd.AnalysisOptions()
+    tasks = [(good, options), (str(tmp_path / "gone.log"), options), (good, options)]
+    stream = (engines.pool_results(tasks, executor=executor, batch_size=3) if engine == "pool"
+              else engines.dask_results(tasks, client=dask_client, batch_size=3))
+    results = dict(stream)
+    assert sorted(results) == [0, 1, 2]
+    assert "gone.log" in results[1]["error"] and not results[1]["starts"]
+    assert [len(results[i]["starts"]) for i in (0, 2)] == [2, 2] and results[0]["error"] is None
+
+
+def analyse_or_die(tasks):
+    """tools.fleet.engines.analyse_batch, but its worker dies on a batch holding broken.log.gz."""
+    from tools.fleet.engines import analyse_batch
+    if any(path.endswith("broken.log.gz") for path, _ in tasks):
+        os._exit(3)
+    return analyse_batch(tasks)
+
+
+@pytest.mark.parametrize("engine", ["pool", "dask"])
+def test_a_batch_whose_worker_died_is_retried_log_by_log(fleet, first, dask_client, monkeypatch, engine):
+    from tools.fleet import engines
+    monkeypatch.setattr(engines, "analyse_batch", analyse_or_die)
+    entries = fd.discover(fleet, fd.AnalysisOptions())
+    kw = dict(workers=2) if engine == "pool" else dict(client=dask_client)   # the pool: its own, it breaks
+    rows = run_fleet(entries, None, engine, batch_size=len(entries), **kw).rows
+    (broken,) = [r for r in rows if r["source"] == "veh_b/broken.log.gz"]
+    assert broken["error"].startswith("worker failed: ") and broken.get("start_id") is None
+    others = lambda rs: [r for r in without_varying(rs) if r["source"] != "veh_b/broken.log.gz"]
+    assert others(rows) == others(first[1]) and len(others(rows)) == 6
 
 
 def test_without_pyarrow_a_parquet_table_is_written_as_csv_and_said(first, tmp_path, monkeypatch, capsys):

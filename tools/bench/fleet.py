@@ -12,7 +12,9 @@ figure; the machine is shared, so compare within the run):
   speed-up and the efficiency (speed-up / workers);
 * the cost per start (wall, and the workers' CPU) at each of ``sizes`` logs on 2 workers;
 * every worker's peak RSS (VmHWM) after the smallest and after the largest run;
-* the Dask LocalCluster (2 processes, 1 thread each) against the pool on the same logs;
+* the Dask LocalCluster (2 processes, 1 thread each) against the pool on the same logs, in
+  the same batches (tools.fleet.engines.batches), at least DASK_REPEATS runs each: wall min
+  and median, and the CPU each run cost the machine;
 * a re-run with nothing changed against the first run, both with the cache: in-process
   (run_fleet + the table), and the CLI as a user runs it (a fresh interpreter: imports,
   hashing pre-check, cache reads, the table);
@@ -24,8 +26,10 @@ workers get no more CPU than the machine gives, so the speed-up is read beside i
 """
 from __future__ import annotations
 
+import os
 import re
 import shutil
+import statistics
 import time
 from pathlib import Path
 
@@ -34,6 +38,7 @@ from tools.bench.offline import PY, run_child
 _STAMP = re.compile(rb"^\((\d+)\.(\d+)\)", re.M)
 DAY_S = 86400
 LOGS_PER_VEHICLE = 20
+DASK_REPEATS = 6              # runs of each engine in the Dask comparison (at least)
 
 
 def _shifted(text: bytes, offset_s: int) -> bytes:
@@ -117,7 +122,7 @@ def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, 
                                      f"{n} logs"))
         out["sizes"] = per_size
         ex1.shutdown()
-        out["dask"] = _dask_vs_pool(entries[:throughput_logs], ex2, warm, repeats)
+        out["dask"] = _dask_vs_pool(entries[:throughput_logs], ex2, warm, max(DASK_REPEATS, repeats))
     finally:
         ex1.shutdown()
         ex2.shutdown()
@@ -141,27 +146,63 @@ def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, 
     return out
 
 
+def _processes_cpu_s(pids) -> float:
+    """The CPU seconds the processes ``pids`` have used so far (psutil: dask.distributed needs it)."""
+    import psutil
+    total = 0.0
+    for pid in pids:
+        t = psutil.Process(pid).cpu_times()
+        total += t.user + t.system
+    return total
+
+
+def _spread(values: list) -> dict:
+    return {"min": round(min(values), 3), "median": round(statistics.median(values), 3),
+            "all": [round(v, 3) for v in values]}
+
+
 def _dask_vs_pool(entries, executor, warm: Path, repeats: int) -> dict:
     """The same logs on a warm LocalCluster (2 processes) and on the warm 2-worker pool,
-    alternately, the best of ``repeats`` each."""
+    ``repeats`` runs each in the order pool, Dask, Dask, pool, … (a drift of the machine's load
+    falls on both).  Wall: the min and the median of each; ``overhead_pct`` from the mins (the
+    other processes on a shared machine only ever slow a run down), ``overhead_pct_median``
+    from the medians.  CPU: the parent's (with a LocalCluster, its scheduler's) and the
+    engine's worker processes', the median of each engine, and ``cpu_overhead_pct``: what the
+    Dask run costs the machine beyond the pool's, which the other processes slow down less."""
     try:
         import distributed
     except ImportError:
         return {"skipped": "dask.distributed not installed (pip install -e '.[fleet]')"}
-    from tools.fleet.engines import local_cluster, warm_up
+    from tools.fleet.engines import BATCHES_PER_WORKER, local_cluster, warm_up
     from tools.fleet.runner import run_fleet
     t0 = time.perf_counter()
+    load = [round(os.getloadavg()[0], 2)]
     with local_cluster(2) as cluster, distributed.Client(cluster) as client:
         client.run(warm_up, 0.0, str(warm))
         up = round(time.perf_counter() - t0, 2)
-        runs = {"pool": [], "dask": []}
-        for _ in range(repeats):
-            runs["pool"].append(_measure(run_fleet(entries, None, executor=executor), "pool, 2 workers"))
-            runs["dask"].append(_measure(run_fleet(entries, None, "dask", client=client),
-                                         "Dask LocalCluster, 2 processes"))
+        pids = {"pool": list(executor._processes), "dask": list(client.run(os.getpid).values())}
+        runs, cpu = {"pool": [], "dask": []}, {"pool": [], "dask": []}
+        for k in range(repeats):
+            for engine in (("pool", "dask") if k % 2 == 0 else ("dask", "pool")):
+                w0 = _processes_cpu_s(pids[engine])
+                if engine == "pool":
+                    fr = run_fleet(entries, None, executor=executor)
+                    runs["pool"].append(_measure(fr, "pool, 2 workers"))
+                else:
+                    fr = run_fleet(entries, None, "dask", client=client)
+                    runs["dask"].append(_measure(fr, "Dask LocalCluster, 2 processes"))
+                cpu[engine].append(fr.parent_cpu_s + _processes_cpu_s(pids[engine]) - w0)
+    load.append(round(os.getloadavg()[0], 2))
     pool, dask = (min(runs[k], key=lambda m: m["wall_s"]) for k in ("pool", "dask"))
-    return {"startup_s": up, "run": dask, "pool": pool, "repeats": repeats,
-            "overhead_pct": round(100 * (dask["wall_s"] / pool["wall_s"] - 1), 1)}
+    wall = {k: _spread([m["wall_s"] for m in runs[k]]) for k in runs}
+    cpu_s = {k: _spread(cpu[k]) for k in cpu}
+    pct = lambda a, b: round(100 * (a / b - 1), 1)
+    return {"startup_s": up, "run": dask, "pool": pool, "repeats": repeats, "order": "pool, Dask, Dask, pool, ...",
+            "tasks_per_worker": BATCHES_PER_WORKER, "load_avg_1min": load,
+            "wall_s": wall, "cpu_s": cpu_s,
+            "overhead_pct": pct(wall["dask"]["min"], wall["pool"]["min"]),
+            "overhead_pct_median": pct(wall["dask"]["median"], wall["pool"]["median"]),
+            "cpu_overhead_pct": pct(cpu_s["dask"]["median"], cpu_s["pool"]["median"])}
 
 
 def projection(r: dict, starts: int = 100_000, workers=(1, 2, 16, 64)) -> dict:
@@ -218,10 +259,16 @@ def table_rows(f: dict) -> list[tuple]:
     if "skipped" in d:
         rows.append(("fleet", "Dask LocalCluster", "not measured: " + d["skipped"]))
     elif d:
+        wall, cpu = d.get("wall_s"), d.get("cpu_s")
+        spread = (f"; median {wall['dask']['median']} s vs {wall['pool']['median']} s "
+                  f"({d['overhead_pct_median']:+} %), "
+                  f"CPU median {cpu['dask']['median']} s vs {cpu['pool']['median']} s ({d['cpu_overhead_pct']:+} %)"
+                  if wall and cpu else "")
         rows.append(("fleet", f"Dask LocalCluster (2 processes) vs pool (2 workers), {d['run']['logs']} logs: wall",
                      f"{d['run']['wall_s']} s vs {d['pool']['wall_s']} s ({d['overhead_pct']:+} %, best of "
-                     f"{d['repeats']}, alternately; cores got {d['run']['cores_obtained']} vs {d['pool']['cores_obtained']}); "
-                     f"CPU per start worker / parent {d['run']['worker_cpu_ms_per_start']} / "
+                     f"{d['repeats']}, alternately{spread}; cores got {d['run']['cores_obtained']} vs "
+                     f"{d['pool']['cores_obtained']}); CPU per start worker / parent "
+                     f"{d['run']['worker_cpu_ms_per_start']} / "
                      f"{d['run']['parent_cpu_ms_per_start']} vs {d['pool']['worker_cpu_ms_per_start']} / "
                      f"{d['pool']['parent_cpu_ms_per_start']} ms; cluster start-up {d['startup_s']} s"))
     rr = f["rerun"]

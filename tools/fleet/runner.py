@@ -1,7 +1,7 @@
 """A fleet run: hash the logs, take what the cache knows, analyse the rest in parallel, and
 build the table's rows.
 
-    hash (stat pre-check) → cache lookup → one task per new content+options → rows
+    hash (stat pre-check) → cache lookup → batches of the new content+options → rows
 
 Identical files (the same content and options) are analysed once.  Results arrive in any
 order; the rows are sorted at the end (tools.fleet.table), so the pool and Dask give the same
@@ -42,14 +42,15 @@ class FleetRun:
 
 def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | None = None,
               dask_address: str = "local", executor=None, client=None, progress: bool = False,
-              check=None) -> FleetRun:
+              check=None, batch_size: int | None = None) -> FleetRun:
     """Analyse the entries (tools.fleet.discover.LogEntry) and return the run with its rows.
 
     engine: "pool" (ProcessPoolExecutor of ``workers``, or the given ``executor``) or "dask"
     (``dask_address``: "local" or tcp://HOST:PORT, or the given ``client``).  cache_path: the
     SQLite cache (None: none kept).  progress: a tqdm bar of files and starts on stderr.
     check: options (the command line's) checked before any task runs that uses them, so that
-    a bad --dbc/--map/--params is one UsageError, not an error row per log."""
+    a bad --dbc/--map/--params is one UsageError, not an error row per log.  batch_size: logs
+    a task (default: tools.fleet.engines.batches sizes them from the logs and workers)."""
     from tools.fleet import engines
     t0, c0 = time.perf_counter(), time.process_time()
     version = tool_version()
@@ -82,8 +83,9 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
                    file=sys.stderr, disable=not progress, dynamic_ncols=True)
         starts_done = sum(len(r.get("starts", ())) * per_key[k] for k, r in results.items() if k in per_key)
         bar.set_postfix(starts=starts_done, refresh=False)
-        stream = (engines.dask_results(tasks, dask_address, workers, client=client) if engine == "dask"
-                  else engines.pool_results(tasks, workers, executor=executor))
+        stream = (engines.dask_results(tasks, dask_address, workers, client=client, batch_size=batch_size)
+                  if engine == "dask" else
+                  engines.pool_results(tasks, workers, executor=executor, batch_size=batch_size))
         try:
             for i, result in stream:
                 k = task_keys[i]
