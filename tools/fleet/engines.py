@@ -31,11 +31,17 @@ import time
 
 BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 BATCHES_PER_WORKER = 4        # tasks a worker: few (Dask's cost per task), enough to even out the end
-# A LocalCluster has no dashboard: its workers need not sample their stacks every 10 ms for
-# the profile page, nor its scheduler and workers check every 20 ms that their event loop
-# is not blocked (a late check only logs a warning).  Idle, the two cost ~60 ms of CPU a
-# second in the scheduler and ~40 ms in each worker, on the cores the analysis runs on.
-LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s"}
+# A LocalCluster for one fleet run, tuned for it (measured on 2 cores, tools.bench --only fleet):
+# * no dashboard, so no profile page: its workers need not sample their stacks every 10 ms;
+# * its scheduler and workers need not check every 20 ms that their event loop is not blocked
+#   (a late check only logs a warning): idle, the two cost ~60 ms of CPU a second in the
+#   scheduler and ~40 ms in each worker, on the cores the analysis runs on (after: 19, 9-10);
+# * glibc keeps its default malloc trimming: Dask sets MALLOC_TRIM_THRESHOLD_=65536 in its
+#   workers to hand freed memory back at once, which turns each large numpy array into an
+#   mmap and its page faults (~600 more a log) and costs the analysis 4-15 % of its CPU; a
+#   worker's memory here is flat (one log at a time, freed after it).
+LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
+                        "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 _DB_CACHE: dict = {}          # per worker process: (path, size, mtime_ns) → cantools Database
 
 
