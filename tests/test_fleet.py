@@ -242,6 +242,20 @@ def test_process_pool_and_dask_local_cluster_give_the_same_table(fleet, first, d
     assert without_varying(run_fleet(entries, None, "dask", client=dask_client).rows) == without_varying(first[1])
 
 
+def test_the_local_cluster_pins_blas_and_keeps_glibc_malloc_trimming(dask_client):
+    env = lambda: {k: os.environ.get(k) for k in ("OPENBLAS_NUM_THREADS", "MALLOC_TRIM_THRESHOLD_")}
+    pinned = os.environ.get("OPENBLAS_NUM_THREADS", "1")         # the nanny's pin, unless set already
+    assert list(dask_client.run(env).values()) == [{"OPENBLAS_NUM_THREADS": pinned, "MALLOC_TRIM_THRESHOLD_": None}] * 2
+
+
+def test_batches_cover_the_tasks_in_order_four_a_worker_at_most_one_log_apart():
+    from tools.fleet.engines import batches
+    assert [len(b) for b in batches(100, 2)] == [12, 13] * 4
+    assert [len(b) for b in batches(10, 2)] == [1, 1, 1, 2, 1, 1, 1, 2] and batches(3, 2) == [[0], [1], [2]]
+    assert batches(7, 2, size=3) == [[0, 1, 2], [3, 4, 5], [6]] and batches(0, 2) == []
+    assert [i for b in batches(1000, 16) for i in b] == list(range(1000))
+
+
 @pytest.mark.parametrize("engine", ["pool", "dask"])
 def test_in_one_batch_a_corrupt_or_unreadable_log_is_that_logs_error_only(fleet, first, executor, dask_client,
                                                                           tmp_path, engine):

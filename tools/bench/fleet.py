@@ -38,7 +38,7 @@ from tools.bench.offline import PY, run_child
 _STAMP = re.compile(rb"^\((\d+)\.(\d+)\)", re.M)
 DAY_S = 86400
 LOGS_PER_VEHICLE = 20
-DASK_REPEATS = 6              # runs of each engine in the Dask comparison (at least)
+DASK_REPEATS = 8              # runs of each engine in the Dask comparison (at least)
 
 
 def _shifted(text: bytes, offset_s: int) -> bytes:
@@ -166,9 +166,11 @@ def _dask_vs_pool(entries, executor, warm: Path, repeats: int) -> dict:
     ``repeats`` runs each in the order pool, Dask, Dask, pool, … (a drift of the machine's load
     falls on both).  Wall: the min and the median of each; ``overhead_pct`` from the mins (the
     other processes on a shared machine only ever slow a run down), ``overhead_pct_median``
-    from the medians.  CPU: the parent's (with a LocalCluster, its scheduler's) and the
-    engine's worker processes', the median of each engine, and ``cpu_overhead_pct``: what the
-    Dask run costs the machine beyond the pool's, which the other processes slow down less."""
+    from the medians, ``overhead_pct_pairs`` the median over the runs next to each other (the
+    k-th of each: they share the machine's load of the moment).  CPU: the parent's (with a
+    LocalCluster, its scheduler's) and the engine's worker processes', the median of each
+    engine, and ``cpu_overhead_pct``: what a Dask run costs the machine beyond a pool run,
+    which the other processes sway less than the wall time."""
     try:
         import distributed
     except ImportError:
@@ -202,6 +204,8 @@ def _dask_vs_pool(entries, executor, warm: Path, repeats: int) -> dict:
             "wall_s": wall, "cpu_s": cpu_s,
             "overhead_pct": pct(wall["dask"]["min"], wall["pool"]["min"]),
             "overhead_pct_median": pct(wall["dask"]["median"], wall["pool"]["median"]),
+            "overhead_pct_pairs": round(statistics.median(100 * (d / p - 1) for d, p in
+                                                          zip(wall["dask"]["all"], wall["pool"]["all"])), 1),
             "cpu_overhead_pct": pct(cpu_s["dask"]["median"], cpu_s["pool"]["median"])}
 
 
@@ -261,7 +265,7 @@ def table_rows(f: dict) -> list[tuple]:
     elif d:
         wall, cpu = d.get("wall_s"), d.get("cpu_s")
         spread = (f"; median {wall['dask']['median']} s vs {wall['pool']['median']} s "
-                  f"({d['overhead_pct_median']:+} %), "
+                  f"({d['overhead_pct_median']:+} %, adjacent runs {d['overhead_pct_pairs']:+} %), "
                   f"CPU median {cpu['dask']['median']} s vs {cpu['pool']['median']} s ({d['cpu_overhead_pct']:+} %)"
                   if wall and cpu else "")
         rows.append(("fleet", f"Dask LocalCluster (2 processes) vs pool (2 workers), {d['run']['logs']} logs: wall",

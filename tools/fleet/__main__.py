@@ -8,9 +8,10 @@
 
 DIR: every log under it (any format tools.analyze reads), the vehicle id = the first folder
 below DIR.  --manifest: a CSV ``path,vehicle[,dbc,map,unit,sampling,params]`` (paths relative
-to it; see tools/fleet/discover.py), with DIR or alone.  Each log is one task, analysed as
+to it; see tools/fleet/discover.py), with DIR or alone.  Each log is analysed as
 ``python -m tools.analyze LOG`` with the options given (each log on its own: nothing learned
-carries from one log into the next).  A log that fails is its row with ``error`` set.
+carries from one log into the next), a few consecutive logs a task (about 4 tasks a worker:
+tools.fleet.engines.batches).  A log that fails is its row with ``error`` set.
 
 Exit status: 0 table written; 1 table written but no log held a complete start; 2 bad input
 (one ``error:`` line).
