@@ -155,57 +155,7 @@ REST_COMPLIANCE = 0.1
 MAX_CORRECTION_SIGMA = 0.5   # rad/s: about the ESKF fill's own error for a lost engine speed (0.6)
 
 
-# The loaded rows' threshold, chosen by the data: the fit at AnalysisConfig.loaded_min_nm (the
-# conservative rows), then at half of it, and half again, as long as the lower threshold's Keq and
-# J_ISG agree with the conservative fit's within AGREEMENT_Z σ of their difference.  The rows are
-# nested, so without a bias from the added rows (teeth near the flank's end) that difference has
-# the variance σ_hi² − σ_lo² (a Hausman test); a clean start, whose σ are small, keeps the
-# conservative rows where the added ones pull it, a noisy start takes them where they only add
-# information.  Halvings 80 → 40 → 20 N·m (a third, to 10, moved the foreign mean by 0.02 %):
-# foreign-sim informed mean |error| natural frequency 0.92 → 0.78 %, Keq 2.10 → 1.90, J_ISG 3.82 →
-# 3.75, J_ICE 3.16 → 3.08; blind natural 1.69 → 1.70, Keq 1.84 → 1.59, J_ISG 4.28 → 3.98, J_ICE
-# 4.80 → 4.89; our plant's 15 drivetrains (tools.paper sweep, 100 Hz) clean Keq 0.48 → 0.42 %,
-# natural 0.35 → 0.32, noisy (10 seeds) Keq 1.84 → 1.65 (max 7.79 → 6.01), J_ISG 1.60 → 1.57,
-# J_ICE 2.72 → 2.69, natural 0.87 → 0.82.  Each halving costs one more fit (~1 ms a start).
-# Not where samples were lost: the fills' errors are unknowns of the fits (ecu.lost_samples), and
-# with 10 % lost and filled 0.6 rad/s off (tests/test_learning.py, 8 seeds) the halvings took
-# J_ISG 0.63 → 1.00 % mean, so such a start keeps the conservative rows.
-LOADED_HALVINGS = 2
-AGREEMENT_Z = 2.0
-
-
-def _no_flank(model: DrivetrainModel) -> bool:
-    """No backlash in the design data (the blind model's linear chain only assumes none)."""
-    return model.backlash_angle == 0.0 and model.chain == "piecewise"
-
-
-def _agrees(conservative: LearningResult, more_rows: LearningResult) -> bool:
-    """Keq and J_ISG of the fit on more rows within AGREEMENT_Z·√(σ_c² − σ_m²) of the conservative's."""
-    for key in ("keq", "inertia_isg"):
-        var = conservative.std_errors.get(key, math.inf) ** 2 - more_rows.std_errors.get(key, math.inf) ** 2
-        diff = abs(getattr(more_rows, key) - getattr(conservative, key))
-        if not (math.isfinite(var) and diff <= AGREEMENT_Z * math.sqrt(max(var, 0.0))):
-            return False
-    return True
-
-
 def learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:
-    """The start's learning (ecu.learning) on the loaded rows the data choose (LOADED_HALVINGS)."""
-    conservative = chosen = _learn(window, model, config)
-    if not conservative.accepted or _no_flank(model) or np.any(window.filled):
-        return chosen
-    threshold = config.loaded_min_nm
-    for _ in range(LOADED_HALVINGS):
-        threshold /= 2.0
-        lower = _learn(window, model, replace(config, loaded_min_nm=threshold))
-        if not (lower.accepted and _agrees(conservative, lower)):
-            break
-        chosen = lower
-    return chosen
-
-
-def _learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> LearningResult:
-    """One learning at config.loaded_min_nm (see the module docs of ecu.learning)."""
     bounds = config.bounds
     d = max(1, round(config.learn_interval_s / window.ts))
     ts = window.ts * d
@@ -265,7 +215,7 @@ def _learn(window: Window, model: DrivetrainModel, config: AnalysisConfig) -> Le
 
     th = std = cond = None
     previous = None
-    no_flank = _no_flank(model)
+    no_flank = model.backlash_angle == 0.0 and model.chain == "piecewise"
     for _ in range(6):
         shaft = ratio * (j_isg * dm_i - u)
         sign = -1.0 if np.sum(shaft[unfired]) < 0 else 1.0        # driving flank while cranking

@@ -30,22 +30,21 @@ def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, di
     return truth, json.loads(out.read_text())
 
 
-# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE; with the loaded
-# rows the data choose, ecu.analysis.learn), by default: two
+# name: measured |error| % (resonance, natural frequency, Keq, i, J_ISG, J_ICE), by default: two
 # senders, so the engine speed's timing is fitted (the simulator's EMS frames leave 0.2 ms later
 # after their sample than the MCU's) and i comes from the speeds' ratio (tools.replay).  J_ISG is
 # the inertia the ISG's speed sees, which leaves out the part of J3 that moves with the engine (J3
 # sits between the damper and a soft shaft; the eq.-6 reduction lumps it on the ISG side): the
 # simulator's own 1 kHz torques give −4.6 / −6.6 % for these two.
 MEASURED = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.30, 1.19, 0.00, 4.18, 3.24),   # engine 10 ms, motor 5 ms
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.34, 0.82, 0.00, 4.45, 2.01),   # both 10 ms
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),   # engine 10 ms, motor 5 ms
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.32, 0.98, 0.00, 4.33, 2.14),   # both 10 ms
 }
 
 
 # --no-estimate-timing: the timestamps taken as the sample instants
 MEASURED_NO_TIMING = {
-    "simA05_case05_f16p80_1start_clean": (0.20, 0.10, 2.54, 0.10, 8.38, 1.59),
+    "simA05_case05_f16p80_1start_clean": (0.20, 0.04, 2.92, 0.10, 8.62, 1.85),
     "simB05_case05_f18p90_1start_clean": (0.16, 0.20, 9.81, 0.00, 3.27, 11.27),
 }
 
@@ -53,7 +52,7 @@ MEASURED_NO_TIMING = {
 # blind: the log, the DBC and the mapping only (ecu.identify, then the learning), measured
 MEASURED_BLIND = {
     "simA05_case05_f16p80_1start_clean": (0.19, 0.26, 1.62, 0.00, 3.80, 3.56),
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.30, 0.75, 0.01, 4.52, 1.81),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.29, 0.89, 0.01, 4.42, 1.92),
 }
 CASES = ([(n, "informed") for n in sorted(MEASURED)] + [(n, "no-timing") for n in sorted(MEASURED_NO_TIMING)]
          + [(n, "blind") for n in sorted(MEASURED_BLIND)])
