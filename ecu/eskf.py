@@ -161,8 +161,11 @@ class Eskf:
         self._measured = (4, 5) if tuning.speed_model == "mean" else (0, 1)    # the states H reads
         self._hsl = slice(self._measured[0], self._measured[1] + 1)
         self._r = sigma ** 2
-        self._joseph = (np.eye(4, 8), np.zeros((8, 8)))     # J and blockdiag(P, R) of the update
-        self._joseph[1][6:, 6:] = self.R
+        # the update's buffers: J = [I − K H | K] and blockdiag(P, R) of the Joseph product
+        # J·blockdiag(P, R)·Jᵀ, Jᵀ, the views the step writes −K₄ (where H reads), K₄ and P into, S⁻¹
+        jac, big = np.eye(4, 8), np.zeros((8, 8))
+        big[6:, 6:] = self.R
+        self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], np.empty((2, 2)))
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -178,6 +181,8 @@ class Eskf:
         self._chain = [(slope, offset, segment_damping(model, slope)) for _, _, slope, offset in self._segments]
         self._cache: dict = {}
         self._step_cache: dict = {}
+        self._steps_by_ts: dict = {}   # ts → per segment, _step_matrices(seg, ts) (None until used)
+        self._subs_by_h: dict = {}     # h → per segment, _matrices(seg, h) (None until used)
         self._spans: dict = {}         # ts → (ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals
 
     @property
@@ -223,7 +228,18 @@ class Eskf:
                 return k
         return len(self._bounds)
 
+    def _per_segment(self, table: dict, h: float) -> list:
+        """The list in `table` (_steps_by_ts or _subs_by_h) of interval h (s): per segment its
+        matrices, None until first used; one lookup by the exact interval per step."""
+        mats = table.get(h)
+        if mats is None:
+            if len(table) > 64:
+                table.clear()
+            mats = table[h] = [None] * len(self._segments)
+        return mats
+
     def _matrices(self, seg: int, h: float):
+        """Φ, Γ, Q of segment seg over h (s), and Φᵀ (cached by h to 1 ns)."""
         key = (seg, round(h, 9))
         mats = self._cache.get(key)
         if mats is None:
@@ -231,25 +247,26 @@ class Eskf:
                 self._cache.clear()
             _, _, slope, offset = self._segments[seg]
             a, b, g = segment_model(self.model, slope, offset)
-            mats = discretise(a, b, g, self._qc, h, self.tuning.discretisation)
-            self._cache[key] = mats
+            phi, gam, q = discretise(a, b, g, self._qc, h, self.tuning.discretisation)
+            mats = self._cache[key] = (phi, gam, q, phi.T)
         return mats
 
     def _step_matrices(self, seg: int, ts: float):
         """One whole step's Φ, Γ, Q in the form the step uses (cached): M = D·[Φ₄ | Γ] (6×6, on
         [x; T_ISG; 1]), D·Φ₄ (6×4) and D·Q·D, where Φ₄ = Φ[:, :4] (the interval integrals ξ
         restart at 0 each step, so Φ's last two columns never act) and D = diag(1, 1, 1, 1,
-        1/ts, 1/ts) turns the integrals into mean speeds."""
+        1/ts, 1/ts) turns the integrals into mean speeds; and (D·Φ₄)ᵀ."""
         key = (seg, round(ts, 9))
         mats = self._step_cache.get(key)
         if mats is None:
             if len(self._step_cache) > 256:
                 self._step_cache.clear()
-            phi, gam, q = self._matrices(seg, ts)
+            phi, gam, q, _ = self._matrices(seg, ts)
             d = np.ones(6)
             d[4:] = 1.0 / ts
             m = np.hstack([phi[:, :4], gam]) * d[:, None]
-            mats = (m, np.ascontiguousarray(m[:, :4]), q * np.outer(d, d))
+            phi4 = np.ascontiguousarray(m[:, :4])
+            mats = (m, phi4, q * np.outer(d, d), phi4.T)
             self._step_cache[key] = mats
         return mats
 
@@ -259,10 +276,15 @@ class Eskf:
         p = np.zeros((6, 6))
         p[:4, :4] = self.P
         h = ts / n_sub
+        by_segment = self._per_segment(self._subs_by_h, h)
         for _ in range(n_sub):
-            phi, gam, q = self._matrices(self.segment(s[2]), h)
-            s = phi @ s + gam @ u
-            p = phi @ p @ phi.T + q
+            seg = self.segment(s.item(2))
+            mats = by_segment[seg]
+            if mats is None:
+                mats = by_segment[seg] = self._matrices(seg, h)
+            phi, gam, q, phi_t = mats
+            s = phi.dot(s) + gam.dot(u)
+            p = phi.dot(p).dot(phi_t) + q
         return s, p
 
     def predict(self, ts: float, isg_torque: float) -> None:
@@ -280,17 +302,23 @@ class Eskf:
         p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
         (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
         v = self._v
-        seg0 = self.segment(v.item(2))
-        m, phi4, q = self._step_matrices(seg0, ts)
+        segment = self.segment
+        seg0 = segment(v.item(2))
+        by_segment = self._per_segment(self._steps_by_ts, ts)
+        mats = by_segment[seg0]
+        if mats is None:
+            mats = by_segment[seg0] = self._step_matrices(seg0, ts)
+        m, phi4, q, phi4_t = mats
         v[4] = isg_torque
-        s = m @ v
-        if self.segment(s.item(2)) != seg0:
+        s = m.dot(v)
+        jac, jac_t, big, jac_h, jac_r, big_p, s_inv = self._buffers
+        if segment(s.item(2)) != seg0:
             s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
             s[4:] /= ts                               # interval integrals → mean speeds
             p[4:, :] /= ts
             p[:, 4:] /= ts
         else:
-            p = phi4 @ self.P @ phi4.T + q
+            p = phi4.dot(self.P).dot(phi4_t) + q
         self.x_prior = s
         isfinite = math.isfinite
         if isfinite(engine_speed) and isfinite(isg_speed):             # both measured
@@ -300,19 +328,18 @@ class Eskf:
             y0, y1 = engine_speed - s.item(ia), isg_speed - s.item(ib)
             a, b, d = p.item(ia, ia) + r, p.item(ia, ib), p.item(ib, ib) + r
             det = a * d - b * b
-            s_inv = np.array(((d / det, -b / det), (-b / det, a / det)))   # closed-form 2×2 S⁻¹
-            k = p[:, self._hsl] @ s_inv                 # K = P Hᵀ S⁻¹
+            s_inv[0, 0], s_inv[0, 1], s_inv[1, 0], s_inv[1, 1] = d / det, -b / det, -b / det, a / det   # S⁻¹ (2×2)
+            k = p[:, self._hsl].dot(s_inv)              # K = P Hᵀ S⁻¹
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
-            s = s + k @ self.y                          # (a new array: x_prior stays the prior)
+            s = s + k.dot(self.y)                       # (a new array: x_prior stays the prior)
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
             # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
             k4 = k[:4]
-            jac, big = self._joseph
-            jac[:, self._hsl] = -k4
-            jac[:, 6:] = k4
-            big[:6, :6] = p
-            p4 = jac @ big @ jac.T
+            jac_h[...] = -k4
+            jac_r[...] = k4
+            big_p[...] = p
+            p4 = jac.dot(big).dot(jac_t)
             self.x_post = s
             v[:4] = s[:4]
             self.P = 0.5 * (p4 + p4.T)
@@ -337,9 +364,9 @@ class Eskf:
             self.x_post = s
             v[:4] = s[:4]
             self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
-        self._limit_twist()
+        seg = self._limit_twist()
         if isfinite(isg_speed) and isfinite(isg_torque):
-            self._check_lash(ts, isg_torque, isg_speed)
+            self._check_lash(ts, isg_torque, isg_speed, seg)
         else:
             self._isg_history = []
 
@@ -349,13 +376,13 @@ class Eskf:
         lost speed."""
         return float(self.x_post[4]), float(self.x_post[5])
 
-    def _check_lash(self, ts: float, isg_torque: float, isg_speed: float) -> None:
+    def _check_lash(self, ts: float, isg_torque: float, isg_speed: float, seg: int) -> None:
         """Where the teeth are in the lash, from the ISG side.  Inside the backlash gap the chain
         torque does not depend on θ, so no innovation can move θ̂ (zero Jacobian): a wrong flank
         at crank start would persist.  When θ̂ is in the gap but the ISG side clearly carries
         torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds ANCHOR_SPAN_S apart (and the
         mean torque between), θ̂ is re-anchored on the characteristic at that torque.  Outside
-        the gap, the converse check (_unload)."""
+        the gap, the converse check (_unload).  seg: θ̂'s segment."""
         spans = self._spans.get(ts)
         if spans is None:
             spans = self._spans[ts] = (max(1, round(ANCHOR_SPAN_S / ts)), max(2, round(UNLOAD_SPAN_S / ts)))
@@ -364,19 +391,13 @@ class Eskf:
         history.append((isg_speed, isg_torque))
         if len(history) > long_span + 1:
             del history[0]
-        m = self.model
-
-        def implied_over(n):        # (ISG-side chain torque, mean T_ISG) over the last n intervals
-            mean_u = sum([h[1] for h in history[-n:]]) / n
-            return m.gear_ratio * (m.inertia_isg * (isg_speed - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
-
-        if self._chain[self.segment(self._v.item(2))][0] != 0.0:
+        if self._chain[seg][0] != 0.0:
             if len(history) == long_span + 1:
-                self._unload(*implied_over(long_span))
+                self._unload(*self._implied_over(long_span, ts))
             return
         if len(history) < span + 1:
             return
-        implied, _ = implied_over(span)
+        implied, _ = self._implied_over(span, ts)
         if abs(implied) < self.tuning.lash_anchor_nm:
             return
         for a, b, slope, offset in self._segments:
@@ -387,6 +408,13 @@ class Eskf:
                     self.P[2, 2] = max(self.P[2, 2], (0.2 * abs(implied) / slope) ** 2)
                     self.anchors += 1
                     return
+
+    def _implied_over(self, n: int, ts: float) -> tuple[float, float]:
+        """(ISG-side chain torque, mean T_ISG) over the last n intervals of ts (s) in the ISG
+        history, N·m."""
+        history, m = self._isg_history, self.model
+        mean_u = sum([h[1] for h in history[-n:]]) / n
+        return m.gear_ratio * (m.inertia_isg * (history[-1][0] - history[-n - 1][0]) / (n * ts) - mean_u), mean_u
 
     def _unload(self, implied: float, isg_torque: float) -> None:
         """The converse of the anchor: θ̂ says the teeth are loaded, but the ISG accelerates as if
@@ -409,17 +437,20 @@ class Eskf:
                 self.anchors += 1
                 return
 
-    def _limit_twist(self) -> None:
-        """Hold θ̂ where |T_shf| = torque_limit.  A model that contradicts the sensors (a gear
-        ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %, so the twist integral runs away
-        at ~25 rad/s at idle) otherwise drives the estimate to 10⁴ N·m; held, it stays bounded
-        and `saturated_steps` says the estimate is not to be trusted."""
+    def _limit_twist(self) -> int:
+        """Hold θ̂ where |T_shf| = torque_limit; returns θ̂'s segment then.  A model that
+        contradicts the sensors (a gear ratio 20 % off makes ω_ISG/i disagree with ω_ICE by 20 %,
+        so the twist integral runs away at ~25 rad/s at idle) otherwise drives the estimate to
+        10⁴ N·m; held, it stays bounded and `saturated_steps` says the estimate is not to be
+        trusted."""
         theta = self._v.item(2)
-        slope, offset, _ = self._chain[self.segment(theta)]
+        seg = self.segment(theta)
+        slope, offset, _ = self._chain[seg]
         torque = slope * theta + offset             # shaft_torque(θ̂)
         if abs(torque) <= self.tuning.torque_limit_nm:
-            self.saturated = max(0, self.saturated - 1)
-            return
+            if self.saturated:
+                self.saturated -= 1
+            return seg
         lo = -math.inf
         target = math.copysign(self.tuning.torque_limit_nm, torque)
         for a, b, slope, offset in self._segments:
@@ -431,6 +462,7 @@ class Eskf:
             self._v[2] = lo
         self.saturated = 50
         self.saturated_steps += 1
+        return self.segment(self._v.item(2))
 
     @property
     def valid(self) -> bool:
