@@ -64,11 +64,11 @@ _OK, _OK_SOME_LOST, _REPEATED, _WRONG_SEQUENCE, _INVALID = (
 
 def signal_reader(message):
     """A decoder of one message's payload: ``read(data) -> {signal: value}``, the values of
-    ``db.decode_message(frame_id, data, decode_choices=False)`` (each signal's own cantools
-    conversion applied to its raw value, so the numbers and their types are cantools'), read
-    from one little-endian integer: raw = (payload >> start) & (2^len − 1), two's complement for
-    signed signals.  None where cantools' path is needed: a multiplexed or container message, a
-    big-endian or IEEE float signal (the caller then decodes with cantools)."""
+    ``db.decode_message(frame_id, data, decode_choices=False)`` (cantools' conversion of each
+    integer signal, raw·scale + offset, computed as cantools does: the same numbers and types),
+    read from one little-endian integer: raw = (payload >> start) & (2^len − 1), two's
+    complement for signed signals.  None where cantools' path is needed: a multiplexed or
+    container message, a big-endian or IEEE float signal (the caller then decodes with cantools)."""
     if message.is_multiplexed() or getattr(message, "is_container", False):
         return None
     fields = []
@@ -76,7 +76,7 @@ def signal_reader(message):
         if s.byte_order != "little_endian" or s.conversion.is_float or s.start + s.length > 8 * message.length:
             return None
         fields.append((s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
-                       1 << s.length, s.conversion.raw_to_scaled))
+                       1 << s.length, s.conversion.scale, s.conversion.offset))
     length = message.length
 
     def read(data: bytes) -> dict | None:
@@ -84,21 +84,40 @@ def signal_reader(message):
             return None
         payload = int.from_bytes(data, "little")
         values = {}
-        for name, start, mask, sign, span, scaled in fields:
+        for name, start, mask, sign, span, scale, offset in fields:
             raw = (payload >> start) & mask
             if raw & sign:
                 raw -= span
-            values[name] = scaled(raw, False)
+            values[name] = raw * scale + offset
         return values
 
     return read
+
+
+def range_checks(message) -> tuple:
+    """(signal, minimum, maximum) of the message's signals whose decoded value can be non-finite
+    or outside its DBC range (None: unbounded): IEEE float signals, and integer signals whose
+    raw extremes convert beyond it.  cantools' conversion of an integer signal is raw·scale +
+    offset, monotonic in raw (also in floating point), so every other signal's values lie
+    within its range whatever the payload: the range check need not read them."""
+    checks = []
+    for s in message.signals:
+        lo, hi = s.minimum, s.maximum
+        if not s.conversion.is_float:
+            raw_min = -(1 << (s.length - 1)) if s.is_signed else 0
+            raw_max = (1 << (s.length - 1)) - 1 if s.is_signed else (1 << s.length) - 1
+            ends = [s.conversion.raw_to_scaled(raw, False) for raw in (raw_min, raw_max)]
+            if all(map(math.isfinite, ends)) and (lo is None or min(ends) >= lo) and (hi is None or max(ends) <= hi):
+                continue
+        checks.append((s.name, lo, hi))
+    return tuple(checks)
 
 
 @dataclass
 class _Stream:
     name: str
     frame_id: int
-    signals: dict
+    range_checks: tuple                # frames.range_checks of its message
     counter: e2e.CounterCheck
     seq: int = -1
     last_t: float | None = None        # timestamp of the last accepted frame
@@ -142,8 +161,7 @@ class InputDecoder:
         self.streams = {}
         for name in self.INPUTS:
             msg = self.db.get_message_by_name(name)
-            limits = {s.name: (s.minimum, s.maximum) for s in msg.signals}
-            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, limits, e2e.CounterCheck(max_delta),
+            self.streams[msg.frame_id] = _Stream(name, msg.frame_id, range_checks(msg), e2e.CounterCheck(max_delta),
                                                  conflict=ConflictMonitor(), rate=RateMonitor(),
                                                  read=signal_reader(msg), crc_ok=e2e.crc_checker(msg.frame_id))
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
@@ -243,13 +261,10 @@ class InputDecoder:
             stream.counter.last_counter = previous
             self._reject("decode")
             return False
-        limits, isfinite = stream.signals, math.isfinite
-        for name, value in values.items():
-            lo, hi = limits.get(name, (None, None))
-            if not isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-                stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
-                self._reject("range")
-                return False
+        if not self._in_range(stream, values):
+            stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
+            self._reject("range")
+            return False
         if step is not None:
             stream.conflict.note(False)
         stream.last_data = data
@@ -266,6 +281,18 @@ class InputDecoder:
             return self.db.decode_message(stream.frame_id, data, decode_choices=False)
         except Exception:
             return None
+
+    @staticmethod
+    def _in_range(stream: _Stream, values: dict) -> bool:
+        """Every decoded value finite and within its DBC range (the signals of range_checks: the
+        others always are)."""
+        isfinite = math.isfinite
+        for name, lo, hi in stream.range_checks:
+            value = values.get(name)
+            if value is not None and (not isfinite(value) or (lo is not None and value < lo)
+                                      or (hi is not None and value > hi)):
+                return False
+        return True
 
     def _commit(self, stream: _Stream, t: float, values: dict, step: int | None, now) -> bool:
         """An accepted frame into its stream's sequence and the pending slots."""
@@ -369,11 +396,9 @@ class InputDecoder:
         if values is None:
             self._reject("flood")
             return
-        for name, value in values.items():
-            lo, hi = stream.signals.get(name, (None, None))
-            if not math.isfinite(value) or (lo is not None and value < lo) or (hi is not None and value > hi):
-                self._reject("flood")
-                return
+        if not self._in_range(stream, values):
+            self._reject("flood")
+            return
         stream.counter.last_counter = data[1] & 0x0F
         stream.last_data = data
         # the sequence step from the time since the last frame taken (the flood's counters are its own)
