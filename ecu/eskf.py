@@ -374,7 +374,8 @@ class Eskf:
     def mean_speeds(self) -> tuple[float, float]:
         """Posterior mean speeds over the last interval (ω̄_ICE, ω̄_ISG), rad/s: the estimate of a
         lost speed."""
-        return float(self.x_post[4]), float(self.x_post[5])
+        w_ice, w_isg = self.x_post[4:6].tolist()
+        return w_ice, w_isg
 
     def _check_lash(self, ts: float, isg_torque: float, isg_speed: float, seg: int) -> None:
         """Where the teeth are in the lash, from the ISG side.  Inside the backlash gap the chain

@@ -29,7 +29,10 @@ class Recorder(EcuPipeline):
         events = super().feed(sample)
         rpm = sample.engine_speed * 60 / (2 * math.pi)
         self.samples += 1
-        self.rpm = [min(self.rpm[0], rpm), max(self.rpm[1], rpm)]
+        if rpm < self.rpm[0]:
+            self.rpm[0] = rpm
+        if rpm > self.rpm[1]:
+            self.rpm[1] = rpm
         self.torque = max(self.torque, abs(sample.isg_torque))
         self.armed |= self.detector.phase != "unarmed"
         return events
