@@ -162,10 +162,12 @@ class Eskf:
         self._hsl = slice(self._measured[0], self._measured[1] + 1)
         self._r = sigma ** 2
         # the update's buffers: J = [I − K H | K] and blockdiag(P, R) of the Joseph product
-        # J·blockdiag(P, R)·Jᵀ, Jᵀ, the views the step writes −K₄ (where H reads), K₄ and P into, S⁻¹
+        # J·blockdiag(P, R)·Jᵀ, Jᵀ, the views the step writes −K₄ (where H reads), K₄ and P into,
+        # P Hᵀ (P's columns that H reads), S⁻¹
         jac, big = np.eye(4, 8), np.zeros((8, 8))
         big[6:, 6:] = self.R
-        self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], np.empty((2, 2)))
+        self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], big[:6, self._hsl],
+                         np.empty((2, 2)))
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -311,7 +313,7 @@ class Eskf:
         m, phi4, q, phi4_t = mats
         v[4] = isg_torque
         s = m.dot(v)
-        jac, jac_t, big, jac_h, jac_r, big_p, s_inv = self._buffers
+        jac, jac_t, big, jac_h, jac_r, big_p, big_ph, s_inv = self._buffers
         if segment(s.item(2)) != seg0:
             s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
             s[4:] /= ts                               # interval integrals → mean speeds
@@ -329,7 +331,8 @@ class Eskf:
             a, b, d = p.item(ia, ia) + r, p.item(ia, ib), p.item(ib, ib) + r
             det = a * d - b * b
             s_inv[0, 0], s_inv[0, 1], s_inv[1, 0], s_inv[1, 1] = d / det, -b / det, -b / det, a / det   # S⁻¹ (2×2)
-            k = p[:, self._hsl].dot(s_inv)              # K = P Hᵀ S⁻¹
+            big_p[...] = p
+            k = big_ph.dot(s_inv)                       # K = P Hᵀ S⁻¹
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
             s = s + k.dot(self.y)                       # (a new array: x_prior stays the prior)
@@ -338,7 +341,6 @@ class Eskf:
             k4 = k[:4]
             jac_h[...] = -k4
             jac_r[...] = k4
-            big_p[...] = p
             p4 = jac.dot(big).dot(jac_t)
             self.x_post = s
             v[:4] = s[:4]

@@ -205,7 +205,8 @@ class InputDecoder:
                 self._reject("unknown_id")
             return False
         t = float(msg.timestamp)
-        if math.isfinite(t):                    # the flood gate, before the CRC and the decoding
+        timed = math.isfinite(t)
+        if timed:                               # the flood gate, before the CRC and the decoding
             rate = stream.rate
             if rate.over(t, FLOOD_BURST + FLOOD_FACTOR * FLOOD_WINDOW_S /
                          (self.cycle_s if self.cycle_measured else MIN_CYCLE_S)):
@@ -226,43 +227,45 @@ class InputDecoder:
         if not stream.crc_ok(data):
             self._reject("crc")
             return False
-        if not math.isfinite(t):
+        if not timed:
             self._reject("timestamp")           # (a log line without a time) cannot be aligned
             return False
         counter = data[1] & 0x0F
+        alive = stream.counter
         if stream.last_t is not None and abs(t - stream.last_t) > RESTART_GAP_CYCLES * self.cycle_s:
-            stream.counter.reset()              # a long silence: the sender (re)starts
+            alive.reset()                       # a long silence: the sender (re)starts
             stream.candidate = None
-        previous = stream.counter.last_counter
-        status = stream.counter.check(counter)
-        if status is _INVALID:
+        previous = alive.last_counter
+        status = alive.check(counter)
+        if status is _OK:
+            step = 1                            # sequence step; None: (re)start
+        elif status is _INVALID:
             self._reject("counter_invalid")
             return False
-        if status is _REPEATED:
+        elif status is _REPEATED:
             stream.conflict.note(data != stream.last_data)     # other data: a second sender
             self._reject("counter_repeated")
             return False
-        step = None                             # sequence step; None: (re)start
-        if status is _WRONG_SEQUENCE:
+        elif status is _WRONG_SEQUENCE:
             stream.conflict.note(True)
-            stream.counter.last_counter = previous          # not adopted from one frame
+            alive.last_counter = previous       # not adopted from one frame
             cand, stream.candidate = stream.candidate, (counter, t)
             if cand is None or (counter - cand[0]) % e2e.COUNTER_MODULO != 1 or t - cand[1] < 0.5 * self.cycle_s:
                 self._reject("counter_sequence")
                 return False
-            stream.counter.last_counter = counter           # a second frame continues it: follow
+            alive.last_counter = counter        # a second frame continues it: follow
             step = self._resync_step(stream, counter, previous, t)
         elif status is _OK_SOME_LOST:
-            step = 1 + stream.counter.last_lost
-        elif status is _OK:
-            step = 1
+            step = 1 + alive.last_lost
+        else:
+            step = None
         values = self._decode(stream, data)
         if values is None:
-            stream.counter.last_counter = previous
+            alive.last_counter = previous
             self._reject("decode")
             return False
-        if not self._in_range(stream, values):
-            stream.counter.last_counter = previous      # as if lost: the next frame is not "repeated"
+        if stream.range_checks and not self._in_range(stream, values):
+            alive.last_counter = previous       # as if lost: the next frame is not "repeated"
             self._reject("range")
             return False
         if step is not None:

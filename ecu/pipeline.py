@@ -201,9 +201,11 @@ class EcuPipeline:
                                                                zip((2, 3, 4), ends)),
                                  fuel, FILLED_ENGINE | FILLED_ISG)
         self.eskf.step(cycle, isg_torque, sample.engine_speed, sample.isg_speed)
-        est_engine, est_isg = self.eskf.mean_speeds
-        engine_speed = sample.engine_speed if has_engine else est_engine
-        isg_speed = sample.isg_speed if has_isg else est_isg
+        engine_speed, isg_speed = sample.engine_speed, sample.isg_speed
+        if not (has_engine and has_isg):            # a lost speed: the ESKF's estimate of it
+            est_engine, est_isg = self.eskf.mean_speeds
+            engine_speed = engine_speed if has_engine else est_engine
+            isg_speed = isg_speed if has_isg else est_isg
         self._fuel = fuel
         self.last_t = sample.t
         row = self._record(sample.t, cycle, engine_speed, isg_speed, isg_torque, fuel,
