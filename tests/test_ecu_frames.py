@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 import dbc
 from dbc import e2e
-from ecu.frames import MIN_PAIRS, InputDecoder
+from ecu.frames import MIN_PAIRS, InputDecoder, range_checks
 
 CYCLE = 0.01
 ENG, ISG = 0x100, 0x101
@@ -129,6 +129,23 @@ def test_every_rejection_reason_is_counted_and_none_reaches_a_sample():
     assert [cycle_of(s) for s in samples] == list(range(10))
     assert all(s.dt == pytest.approx(CYCLE) for s in samples[1:])
     assert dec.lost_frames == 0
+
+
+def test_range_checks_leave_out_only_signals_that_cannot_fail():
+    """frames.range_checks names every signal a payload can put out of its DBC range: random
+    payloads decode the others within range; a narrowed or IEEE float signal is checked."""
+    rng = random.Random(11)
+    for db, speed_checked in ((dbc.load(), False), (_narrow_dbc(), True), (_narrow_dbc(float_speed=True), True)):
+        engine = db.get_message_by_name(dbc.ENGINE_DATA)
+        assert ("EngineSpeed" in {name for name, _, _ in range_checks(engine)}) == speed_checked
+        for msg in db.messages:
+            checked = {name for name, _, _ in range_checks(msg)}
+            for _ in range(300):
+                values = db.decode_message(msg.frame_id, bytes(rng.getrandbits(8) for _ in range(msg.length)),
+                                           decode_choices=False)
+                for s in msg.signals:
+                    if s.name not in checked:
+                        assert s.minimum <= values[s.name] <= s.maximum, (msg.name, s.name)
 
 
 def test_nan_values_are_range_rejections():
