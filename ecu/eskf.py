@@ -168,6 +168,9 @@ class Eskf:
         big[6:, 6:] = self.R
         self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], big[:6, self._hsl],
                          np.empty((2, 2)))
+        # point speeds: H reads states 0, 1, whose columns of J are I's minus K₄ (mean speeds: H reads
+        # the speed states 4, 5, outside the kept block, so those columns are −K₄ alone)
+        self._jac_h_identity = np.eye(4, 8)[:, self._hsl].copy() if tuning.speed_model == "point" else None
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -339,7 +342,10 @@ class Eskf:
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
             # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
             k4 = k[:4]
-            jac_h[...] = -k4
+            if self._jac_h_identity is None:
+                jac_h[...] = -k4
+            else:
+                np.subtract(self._jac_h_identity, k4, out=jac_h)
             jac_r[...] = k4
             p4 = jac.dot(big).dot(jac_t)
             self.x_post = s

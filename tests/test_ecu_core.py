@@ -56,6 +56,24 @@ def test_eskf_tracks_a_2dof_plant_exactly_in_the_noise_free_limit():
     assert abs(err[-1]) < 1e-3 * peak
 
 
+def test_point_speed_eskf_tracks_the_2dof_plant():
+    """The paper's printed filter (speed_model="point": H reads states 0, 1, inside the kept
+    block of the Joseph update; Euler): on the noise-free 2-DOF run it follows the shaft torque
+    and its covariance stays positive definite.  (The shared update buffer once held −K₄ where I − K₄ belongs: the paper variant's
+    RMSE in tools.paper went from 22 to 1,394 N·m.)"""
+    m_e, m_i, u, shaft = _two_dof_run(LINEAR)
+    kf = Eskf(LINEAR, EskfTuning(speed_model="point", discretisation="euler"))
+    err = []
+    for k in range(len(u)):
+        kf.step(0.01, u[k], m_e[k], m_i[k])
+        assert np.all(np.linalg.eigvalsh(kf.P) > 0)
+        err.append(kf.damper_torque - shaft[k])
+    peak = np.max(np.abs(shaft))
+    # measured 71 N·m of 257 (Euler at 100 Hz and point speeds of interval means: the paper's
+    # printed filter is no better); with the buffer bug 1,399 N·m
+    assert np.sqrt(np.mean(np.square(err[50:]))) < 0.5 * peak
+
+
 def test_forward_euler_is_unstable_at_50_hz_and_exact_zoh_is_not():
     a, b, g = segment_model(LINEAR, LINEAR.keq, 0.0)
     qc = np.eye(4)
