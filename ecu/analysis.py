@@ -44,8 +44,8 @@ class AnalysisConfig:
     # (noisy J_ISG 1.56, Keq 1.79, natural frequency 0.85/3.36 %); 100: J_ISG noisy 1.66 %.
     # Without backlash in the design data (backlash_angle 0, the piecewise chain) there is no flank
     # and the threshold does not apply: every unfired row enters, both damper stages either way
-    # round (learn()).  foreign-sim, informed, the 8 drivetrains without lash among the 28 starts
-    # (the same for the others): mean |error| natural frequency 1.20 -> 0.92 %, Keq 2.19 -> 2.10,
+    # round (learn()).  foreign-sim, informed, 28 starts (only the 8 lash-free drivetrains'
+    # change): mean |error| natural frequency 1.20 -> 0.92 %, Keq 2.19 -> 2.10,
     # J_ISG 4.17 -> 3.82, J_ICE 3.89 -> 3.16 (the 20 Hz one's natural frequency 4.82 -> 0.03 %).
     # The blind model's linear chain only assumes no lash (identify.py): it keeps the threshold.
     loaded_min_nm: float = 80.0

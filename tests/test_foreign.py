@@ -39,6 +39,9 @@ def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, di
 MEASURED = {
     "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),   # engine 10 ms, motor 5 ms
     "simB05_case05_f18p90_1start_clean": (0.16, 0.32, 0.98, 0.00, 4.33, 2.14),   # both 10 ms
+    # no gear lash in the design data: every unfired row in the ISG fit (ecu.analysis.learn; with
+    # the loaded rows alone this start's natural frequency was 4.82 % off, Keq 5.72, J_ICE 16.5)
+    "simA07_case07_f20p00_1start_noisy": (0.00, 0.03, 0.85, 0.04, 3.66, 0.17),
 }
 
 
