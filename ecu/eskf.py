@@ -162,15 +162,15 @@ class Eskf:
         self._hsl = slice(self._measured[0], self._measured[1] + 1)
         self._r = sigma ** 2
         # the update's buffers: J = [I − K H | K] and blockdiag(P, R) of the Joseph product
-        # J·blockdiag(P, R)·Jᵀ, Jᵀ, the views the step writes −K₄ (where H reads), K₄ and P into,
+        # J·blockdiag(P, R)·Jᵀ, Jᵀ, the views the step writes I − K₄ (where H reads), K₄ and P into,
         # P Hᵀ (P's columns that H reads), S⁻¹
         jac, big = np.eye(4, 8), np.zeros((8, 8))
         big[6:, 6:] = self.R
         self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], big[:6, self._hsl],
                          np.empty((2, 2)))
-        # point speeds: H reads states 0, 1, whose columns of J are I's minus K₄ (mean speeds: H reads
-        # the speed states 4, 5, outside the kept block, so those columns are −K₄ alone)
-        self._jac_h_identity = np.eye(4, 8)[:, self._hsl].copy() if tuning.speed_model == "point" else None
+        # I's columns where H reads, from which the step subtracts K₄: zeros for mean speeds (H reads
+        # the speed states 4, 5, outside the kept block), I's own columns for point speeds (0, 1)
+        self._jac_h_identity = np.eye(4, 8)[:, self._hsl].copy()
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -342,10 +342,7 @@ class Eskf:
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
             # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
             k4 = k[:4]
-            if self._jac_h_identity is None:
-                jac_h[...] = -k4
-            else:
-                np.subtract(self._jac_h_identity, k4, out=jac_h)
+            np.subtract(self._jac_h_identity, k4, out=jac_h)
             jac_r[...] = k4
             p4 = jac.dot(big).dot(jac_t)
             self.x_post = s
