@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from tools.fleet.table import VARYING, read_table
+from tools.paper.foreign import informed_params
 
 ROOT = Path(__file__).resolve().parents[1]
 FOREIGN = ROOT.parent / "shared" / "foreign-sim"
@@ -24,18 +25,6 @@ LOGS = (("simA", "simA06_case06_f18p40_2starts_clean", False),
         ("simA", "simA03_case03_f14p00_1start_clean", True),
         ("simB", "simB09_linD_f16p40_2starts_clean", False),
         ("simB", "simB05_case05_f18p90_1start_clean", True))
-
-
-def _design_params(truth: dict, path: Path) -> Path:
-    """The design data as ../shared/tools/foreign_eval.py gives them (damper, lash, drag exact;
-    Keq and the inertias 20 % low): what an engineer's CAD file holds."""
-    p6, s0 = truth["params_6dof"], truth["starts"][0]
-    path.write_text(json.dumps({
-        "keq": 0.8 * s0["keq"], "gear_ratio": s0["gear_ratio"], "inertia_isg": 0.8 * s0["inertia_isg"],
-        "inertia_ice": 0.8 * s0["inertia_ice"], "backlash_angle": p6["theta_g"], "damper_limit_angle": p6["theta_d"],
-        "damper_stiffness_stage1": p6["K23_1"], "damper_stiffness_stage2": p6["K23_2"],
-        "damper_damping": p6["C23"], "isg_damping": p6["Ce6"]}))
-    return path
 
 
 def _run(*args) -> subprocess.CompletedProcess:
@@ -49,7 +38,10 @@ def test_fleet_of_foreign_vehicles_equals_tools_analyze(tmp_path):
         truth = json.loads((FOREIGN / f"{name}.truth.json").read_text())
         log, dbc = FOREIGN / truth["log_file"], FOREIGN / Path(truth["dbc"]).name
         mapping = [f"{role}={sig}" for role, sig in truth["mapping"].items()]
-        params = _design_params(truth, tmp_path / f"{name}.params.json") if informed else None
+        params = None
+        if informed:        # the design data as foreign_eval gives them (Keq and the inertias 20 % low)
+            params = tmp_path / f"{name}.params.json"
+            params.write_text(json.dumps(informed_params(truth)))
         rows.append({"path": str(log), "vehicle": vehicle, "dbc": str(dbc), "map": ";".join(mapping),
                      "params": str(params) if params else ""})
         out = tmp_path / f"{name}.json"
