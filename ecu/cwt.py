@@ -245,27 +245,60 @@ def _vertex_2d(u3, l33):
     """Vertex (u, d, log-peak) of the quadratic l = c0 + c1·u + c2·d + c3·u² + c4·u·d + c5·d²
     fitted (least squares) to log|W| on the 3 × 3 cells around the peak: relative scales u3
     by sample offsets d = −1, 0, 1.  None where it has no maximum inside them (a stationary
-    tone: flat in d, where the 1-D parabolas are exact)."""
-    uu, dd = np.meshgrid(np.asarray(u3, float), np.array([-1.0, 0.0, 1.0]), indexing="ij")
-    uu, dd = uu.ravel(), dd.ravel()
-    basis = lambda a, b: np.array([np.ones_like(a), a, b, a * a, a * b, b * b])
-    c = np.linalg.lstsq(basis(uu, dd).T, np.asarray(l33, float).ravel(), rcond=None)[0]
-    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
-    if not (hess[0, 0] < 0 and np.linalg.det(hess) > 1e-12 * abs(hess[0, 0] * hess[1, 1])):
+    tone: flat in d, where the 1-D parabolas are exact).  The fit is the pseudo-inverse of the
+    design (cached by u3: on the log-spaced grid every peak has the same relative scales)."""
+    c = _quadratic_2d_pinv(*map(float, u3)) @ np.asarray(l33, float).ravel()
+    h00, h01, h11 = 2.0 * c[3], c[4], 2.0 * c[5]
+    det = h00 * h11 - h01 * h01
+    if not (h00 < 0 and det > 1e-12 * abs(h00 * h11)):
         return None
-    u_pk, d_pk = np.linalg.solve(hess, -c[1:3])
+    # the stationary point: H·[u, d] = −[c1, c2] (2 × 2, Cramer)
+    u_pk = (-c[1] * h11 + c[2] * h01) / det
+    d_pk = (-c[2] * h00 + c[1] * h01) / det
     if abs(d_pk) > 1.0:
         return None
-    return float(u_pk), float(d_pk), float(c @ basis(np.array(u_pk), np.array(d_pk)))
+    log_pk = c[0] + c[1] * u_pk + c[2] * d_pk + c[3] * u_pk * u_pk + c[4] * u_pk * d_pk + c[5] * d_pk * d_pk
+    return float(u_pk), float(d_pk), float(log_pk)
+
+
+@lru_cache(maxsize=64)
+def _quadratic_2d_pinv(u0: float, u1: float, u2: float) -> np.ndarray:
+    """Pseudo-inverse (6 × 9) of the design of _vertex_2d's quadratic on the cells u × d."""
+    uu, dd = np.meshgrid(np.array([u0, u1, u2]), np.array([-1.0, 0.0, 1.0]), indexing="ij")
+    uu, dd = uu.ravel(), dd.ravel()
+    pinv = np.linalg.pinv(np.column_stack([np.ones_like(uu), uu, dd, uu * uu, uu * dd, dd * dd]))
+    pinv.setflags(write=False)
+    return pinv
+
+
+def _parabola(u3, l3) -> tuple[float, float, float]:
+    """(a2, a1, a0) of the parabola a2·u² + a1·u + a0 through 3 points (distinct u), from the
+    divided differences (what np.polyfit(u3, l3, 2) solves by least squares, in closed form)."""
+    u0, u1, u2 = map(float, u3)
+    l0, l1, l2 = map(float, l3)
+    d01, d12 = (l1 - l0) / (u1 - u0), (l2 - l1) / (u2 - u1)
+    a2 = (d12 - d01) / (u2 - u0)
+    a1 = d01 - a2 * (u0 + u1)
+    return a2, a1, l0 - u0 * (a1 + a2 * u0)
 
 
 def _crossing(u3, l3, level, i):
     """u where the parabola through (u3, l3) equals `level`, inside [u3[i], u3[i+1]]."""
     lo, hi = sorted((u3[i], u3[i + 1]))
-    r = np.roots(np.polyfit(u3, l3, 2) - [0.0, 0.0, level])
-    r = r[(np.abs(r.imag) < 1e-12) & (r.real >= lo) & (r.real <= hi)].real
-    if r.size:
-        return float(r[0])
+    a2, a1, a0 = _parabola(u3, l3)
+    c = a0 - level
+    roots: tuple = ()
+    if a2 != 0.0:
+        disc = a1 * a1 - 4.0 * a2 * c
+        if disc >= 0.0:
+            # the stable pair: q = −(a1 + sign(a1)·√disc)/2, roots q/a2 and c/q
+            q = -0.5 * (a1 + math.copysign(math.sqrt(disc), a1))
+            roots = (q / a2, c / q) if q != 0.0 else (0.0,)
+    elif a1 != 0.0:
+        roots = (-c / a1,)
+    inside = [r for r in roots if lo <= r <= hi]
+    if inside:
+        return float(inside[0])
     w = (level - l3[i]) / (l3[i + 1] - l3[i])             # linear fallback
     return float(u3[i] + w * (u3[i + 1] - u3[i]))
 
@@ -348,9 +381,9 @@ def find_resonance(x, fs, voices_per_octave=15, f_min=None, f_max=None, omega0=6
                     f"edge of the searched cells at {f[k]:.3f} Hz)", grid, float(f[k]))
     logm = np.log(np.maximum(mag[:, n], 1e-300))
     u = s / s[k] - 1.0                                   # relative scale, well conditioned
-    a2, a1, a0 = np.polyfit(u[k - 1:k + 2], logm[k - 1:k + 2], 2)
-    u_pk = float(np.clip(-a1 / (2 * a2), u[k - 1], u[k + 1])) if a2 < 0 else 0.0
-    log_pk = float(np.polyval([a2, a1, a0], u_pk))
+    a2, a1, a0 = _parabola(u[k - 1:k + 2], logm[k - 1:k + 2])
+    u_pk = min(max(-a1 / (2 * a2), float(u[k - 1])), float(u[k + 1])) if a2 < 0 else 0.0   # (u ascends)
+    log_pk = (a2 * u_pk + a1) * u_pk + a0
     dt, gain = (0.0, 0.0) if n in (0, x.size - 1) else _vertex(np.log(mag[k, n - 1:n + 2]))
     # the peak of |W| over the time-scale plane, not the scale parabola at the peak's sample: on a
     # ridge that drifts in frequency (a start's transient) the latter jumps with the sample grid

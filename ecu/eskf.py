@@ -126,7 +126,10 @@ def segment_model(model: DrivetrainModel, slope: float, offset: float):
 
 
 def discretise(a, b, g, qc, h: float, method: str):
-    """Φ, Γ, Q of ẋ = A x + B u + G w over h (ZOH input; Van Loan for Q) or by forward Euler."""
+    """Φ, Γ, Q of ẋ = A x + B u + G w over h (ZOH input; Van Loan for Q) or by forward Euler.
+    (One exponential of [[−A, G Qc Gᵀ, 0], [0, Aᵀ, 0], [0, Bᵀ, 0]]·h would give all three for
+    0.75× the cost, but its 14 × 14 products round differently with the number of BLAS threads
+    — results would then depend on OPENBLAS_NUM_THREADS; these two, 8 × 8 and 12 × 12, do not.)"""
     n = a.shape[0]
     gqg = g @ qc @ g.T
     if method == "euler":
@@ -141,6 +144,28 @@ def discretise(a, b, g, qc, h: float, method: str):
     ev = expm(vl * h)
     q = ev[n:, n:].T @ ev[:n, n:]
     return e[:n, :n], e[:n, n:], 0.5 * (q + q.T)
+
+
+_DISCRETE: dict = {}          # discretised(): (A, B, G, Qc, h, method) bytes → (Φ, Γ, Q, Φᵀ)
+_DISCRETE_MAX = 512
+
+
+def discretised(a, b, g, qc, h: float, method: str):
+    """discretise's (Φ, Γ, Q) and Φᵀ, read-only, shared by every filter of the process: a new
+    Eskf on a model already seen (the nominal one, for each log of a fleet worker, or a live
+    ECU's reset) reuses them instead of computing the exponentials again (the same inputs give
+    the same bits either way)."""
+    key = (a.tobytes(), b.tobytes(), g.tobytes(), qc.tobytes(), float(h), method)
+    mats = _DISCRETE.get(key)
+    if mats is None:
+        if len(_DISCRETE) >= _DISCRETE_MAX:
+            _DISCRETE.clear()
+        phi, gam, q = discretise(a, b, g, qc, h, method)
+        mats = (phi, gam, q, phi.T)
+        for x in mats:
+            x.setflags(write=False)
+        _DISCRETE[key] = mats
+    return mats
 
 
 class Eskf:
@@ -252,8 +277,7 @@ class Eskf:
                 self._cache.clear()
             _, _, slope, offset = self._segments[seg]
             a, b, g = segment_model(self.model, slope, offset)
-            phi, gam, q = discretise(a, b, g, self._qc, h, self.tuning.discretisation)
-            mats = self._cache[key] = (phi, gam, q, phi.T)
+            mats = self._cache[key] = discretised(a, b, g, self._qc, h, self.tuning.discretisation)
         return mats
 
     def _step_matrices(self, seg: int, ts: float):

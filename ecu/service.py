@@ -71,6 +71,9 @@ class ClampingEncoder(ProtectedEncoder):
         return can.Message(arbitration_id=self.frame_id, is_extended_id=False, data=self.encode(values))
 
 
+_WARMED_ANALYSES: set = set()     # EcuService._warm_analysis: (cycle s, settings) done
+
+
 class EcuService:
     def __init__(self, bus, pipeline: EcuPipeline, db=None, store: Store | None = None,
                  max_starts: int | None = None, tick_s: float = 0.02, emit=None,
@@ -124,11 +127,17 @@ class EcuService:
         pipeline.defer_analysis = True           # a start's analysis runs after the tick's sends
 
     def _warm_analysis(self) -> None:
-        """Run the post-start analysis once on a dummy window (first-call costs off the tick)."""
+        """Run the post-start analysis once on a dummy window (first-call costs off the tick):
+        once per process, input cycle and analysis settings (what it warms, the imports and
+        the CWT's and the filters' caches, is the process's; a replay makes a service per log)."""
         import numpy as np
 
         from .analysis import Window, analyse
 
+        key = (self.pipeline.cycle_s, repr(self.pipeline.analysis_config))
+        if key in _WARMED_ANALYSES:
+            return
+        _WARMED_ANALYSES.add(key)
         n = int(round(1.2 / self.pipeline.cycle_s))
         t = np.arange(n) * self.pipeline.cycle_s
         x = np.sin(2 * np.pi * 14.5 * t)
