@@ -193,6 +193,7 @@ class Eskf:
         big[6:, 6:] = self.R
         self._buffers = (jac, jac.T, big, jac[:, self._hsl], jac[:, 6:], big[:6, :6], big[:6, self._hsl],
                          np.empty((2, 2)))
+        self._half = np.full((4, 4), 0.5)   # (an array operand: 0.5·X costs less than with the scalar)
         # I's columns where H reads, from which the step subtracts K₄: zeros for mean speeds (H reads
         # the speed states 4, 5, outside the kept block), I's own columns for point speeds (0, 1)
         self._jac_h_identity = np.eye(4, 8)[:, self._hsl].copy()
@@ -347,7 +348,8 @@ class Eskf:
             p[4:, :] /= ts
             p[:, 4:] /= ts
         else:
-            p = phi4.dot(self.P).dot(phi4_t) + q
+            p = phi4.dot(self.P).dot(phi4_t)
+            p += q
         self.x_prior = s
         isfinite = math.isfinite
         if isfinite(engine_speed) and isfinite(isg_speed):             # both measured
@@ -371,7 +373,11 @@ class Eskf:
             p4 = jac.dot(big).dot(jac_t)
             self.x_post = s
             v[:4] = s[:4]
-            self.P = 0.5 * (p4 + p4.T)
+            # ½·(P + Pᵀ), the same bits as 0.5 * (p4 + p4.T): adding a contiguous copy of the
+            # transpose is cheaper than adding the strided view (4 × 4: 0.7 against 1.8 µs)
+            p4 += p4.T.copy()
+            p4 *= self._half
+            self.P = p4
         else:
             z = np.array((engine_speed, isg_speed))
             seen = np.isfinite(z)
