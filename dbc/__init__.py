@@ -12,7 +12,9 @@ import functools
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
-import cantools
+# cantools (and through it python-can, which imports asammdf when it is installed: 0.3 s) is
+# imported where a DBC is loaded, so that what needs only the names and errors starts fast
+# (tools.fleet's re-run, when every log is in its cache, loads no DBC)
 
 __all__ = [
     "DBC_PATH", "DbcError", "load", "cycle_time_s", "check_input_cycles", "require_messages",
@@ -99,6 +101,8 @@ def _load_file(path: Path, strict: bool) -> cantools.database.can.Database:
         raise DbcError(f"DBC file {path}: not found")
     if path.stat().st_size > MAX_DBC_BYTES:
         raise DbcError(f"DBC file {path}: larger than {MAX_DBC_BYTES >> 20} MiB, not loaded")
+    import cantools
+
     try:
         db = cantools.database.load_file(str(path), database_format="dbc", strict=strict)
     except (OSError, UnicodeError, cantools.database.UnsupportedDatabaseFormatError,

@@ -56,11 +56,11 @@ _GZIPPABLE = (".asc", ".blf", ".csv", ".log", ".trc")
 
 
 def _mf4_available() -> bool:
-    try:
-        import asammdf  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """asammdf is installed (found, not imported: its import costs 0.3 s, which a listing of
+    the readable suffixes, e.g. tools.fleet's discovery, need not pay; a broken install then
+    fails where an .mf4 is read, with read()'s message)."""
+    from importlib.util import find_spec
+    return find_spec("asammdf") is not None
 
 
 def supported_suffixes() -> list[str]:
