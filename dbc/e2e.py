@@ -14,7 +14,7 @@ import enum
 
 __all__ = [
     "COUNTER_MODULO", "COUNTER_INVALID", "crc8_sae_j1850", "e2e_crc", "protect",
-    "check_crc", "crc_checker", "next_counter", "E2EStatus", "CounterCheck",
+    "check_crc", "crc_checker", "crc_ok_rows", "next_counter", "E2EStatus", "CounterCheck",
 ]
 
 _POLY = 0x1D
@@ -95,6 +95,28 @@ def crc_checker(data_id: int):
         return data[0] == table[c ^ d7]
 
     return check
+
+
+_NP_TABLES = None                 # crc_ok_rows: _TABLE and _TABLE2 as numpy arrays
+
+
+def crc_ok_rows(data_id: int, rows):
+    """check_crc(data_id, row) for each row of an (n, 8) uint8 array, as a bool array: the
+    same two-byte table walk as crc_checker, on numpy columns (a replayed log's frames checked
+    in bulk instead of one by one)."""
+    import numpy as np
+    global _NP_TABLES
+    if _NP_TABLES is None:
+        crc_checker(data_id)                    # builds the two-byte table
+        _NP_TABLES = np.array(_TABLE, np.uint8), np.array(_TABLE2, np.uint8)
+    rows = np.asarray(rows, dtype=np.uint8).reshape(-1, 8)
+    table, table2 = _NP_TABLES
+    state = crc8_sae_j1850(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), init=0x00) ^ 0xFF
+    d = rows.astype(np.intp)
+    c = table2[(state ^ d[:, 1]) << 8 | d[:, 2]].astype(np.intp)
+    c = table2[(c ^ d[:, 3]) << 8 | d[:, 4]].astype(np.intp)
+    c = table2[(c ^ d[:, 5]) << 8 | d[:, 6]].astype(np.intp)
+    return rows[:, 0] == table[c ^ d[:, 7]]
 
 
 def next_counter(c: int) -> int:

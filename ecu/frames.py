@@ -62,13 +62,9 @@ _OK, _OK_SOME_LOST, _REPEATED, _WRONG_SEQUENCE, _INVALID = (
     e2e.E2EStatus.INVALID)
 
 
-def signal_reader(message):
-    """A decoder of one message's payload: ``read(data) -> {signal: value}``, the values of
-    ``db.decode_message(frame_id, data, decode_choices=False)`` (cantools' conversion of each
-    integer signal, raw·scale + offset, computed as cantools does: the same numbers and types),
-    read from one little-endian integer: raw = (payload >> start) & (2^len − 1), two's
-    complement for signed signals.  None where cantools' path is needed: a multiplexed or
-    container message, a big-endian or IEEE float signal (the caller then decodes with cantools)."""
+def _signal_fields(message):
+    """(name, start, mask, sign bit, span, scale, offset) of each signal (see signal_reader),
+    or None where cantools' own decoding is needed."""
     if message.is_multiplexed() or getattr(message, "is_container", False):
         return None
     fields = []
@@ -77,6 +73,19 @@ def signal_reader(message):
             return None
         fields.append((s.name, s.start, (1 << s.length) - 1, (1 << (s.length - 1)) if s.is_signed else 0,
                        1 << s.length, s.conversion.scale, s.conversion.offset))
+    return fields
+
+
+def signal_reader(message):
+    """A decoder of one message's payload: ``read(data) -> {signal: value}``, the values of
+    ``db.decode_message(frame_id, data, decode_choices=False)`` (cantools' conversion of each
+    integer signal, raw·scale + offset, computed as cantools does: the same numbers and types),
+    read from one little-endian integer: raw = (payload >> start) & (2^len − 1), two's
+    complement for signed signals.  None where cantools' path is needed: a multiplexed or
+    container message, a big-endian or IEEE float signal (the caller then decodes with cantools)."""
+    fields = _signal_fields(message)
+    if fields is None:
+        return None
     length = message.length
 
     def read(data: bytes) -> dict | None:
@@ -92,6 +101,39 @@ def signal_reader(message):
         return values
 
     return read
+
+
+def rows_reader(message):
+    """signal_reader's decoding for the rows of an (n, 8) uint8 array at once: ``read_rows(rows)
+    -> [{signal: value}, …]``, each dict equal to read(row) in numbers and types (raw·scale
+    computed in the type Python's arithmetic takes: int64 for int factors, else float64, then +
+    offset likewise; two separate IEEE operations either way).  None where signal_reader is, for
+    a message that is not 8 bytes, or where int64 could overflow (a raw of over 32 bits, an
+    integer factor beyond 2^20)."""
+    import numpy as np
+    fields = _signal_fields(message)
+    if fields is None or message.length != 8:
+        return None
+    for _, _, mask, _, _, scale, offset in fields:
+        if mask >= 1 << 32 or not all(isinstance(v, float) or (isinstance(v, int) and abs(v) < 1 << 20)
+                                      for v in (scale, offset)):
+            return None
+
+    def read_rows(rows) -> list[dict]:
+        payload = np.ascontiguousarray(rows, dtype=np.uint8).reshape(-1, 8).view("<u8").ravel()
+        columns = []
+        for name, start, mask, sign, span, scale, offset in fields:
+            raw = ((payload >> np.uint64(start)) & np.uint64(mask)).astype(np.int64)
+            if sign:
+                raw = np.where(raw & sign, raw - span, raw)
+            value = raw * scale if isinstance(scale, int) else raw.astype(np.float64) * scale
+            value = value + offset if isinstance(offset, int) or value.dtype == np.float64 \
+                else value.astype(np.float64) + offset
+            columns.append(value.tolist())
+        names = [f[0] for f in fields]
+        return [dict(zip(names, row)) for row in zip(*columns)]
+
+    return read_rows
 
 
 def range_checks(message) -> tuple:
@@ -130,6 +172,7 @@ class _Stream:
     crowded_t: float | None = None     # the last frame accepted within half a cycle of the one before
     read: object = None                # signal_reader of its message (None: cantools decodes)
     crc_ok: object = None              # e2e.crc_checker of its ID: check_crc(frame_id, data)
+    read_rows: object = None           # rows_reader of its message (screen)
 
     def reset(self):
         self.counter.reset()
@@ -163,7 +206,8 @@ class InputDecoder:
             msg = self.db.get_message_by_name(name)
             self.streams[msg.frame_id] = _Stream(name, msg.frame_id, range_checks(msg), e2e.CounterCheck(max_delta),
                                                  conflict=ConflictMonitor(), rate=RateMonitor(),
-                                                 read=signal_reader(msg), crc_ok=e2e.crc_checker(msg.frame_id))
+                                                 read=signal_reader(msg), crc_ok=e2e.crc_checker(msg.frame_id),
+                                                 read_rows=rows_reader(msg))
         self._engine = self.streams[self.db.get_message_by_name(dbc.ENGINE_DATA).frame_id]
         self._isg = self.streams[self.db.get_message_by_name(dbc.ISG_DATA).frame_id]
         # the contract's other IDs (outputs, PlantTruth): counted as ignored, not rejected
@@ -178,6 +222,33 @@ class InputDecoder:
         self.last_rx = {name: None for name in self.INPUTS}   # caller's clock at accept()
 
     # ---- validation -------------------------------------------------------------------
+    def screen(self, arbitration_id, is_extended, kind_is_data, dlc, data) -> dict:
+        """For a replay of recorded frames: the CRC check and the decoding of the input frames
+        among the rows of these arrays (numpy; data (n, 8) uint8), done in bulk, as {row:
+        (crc_ok, values)}; values None where the CRC fails or the message needs cantools.
+        accept() takes them from a frame's ``screened`` attribute instead of computing them: the
+        same pure functions of the payload (e2e.crc_ok_rows, rows_reader), every other check and
+        all the state as for any frame.  {} with a SecOC verifier (it rewrites the payload)."""
+        import numpy as np
+        out = {}
+        if self.verifier is not None:
+            return out
+        ids = np.asarray(arbitration_id)
+        plain = np.asarray(kind_is_data, bool) & ~np.asarray(is_extended, bool) & (np.asarray(dlc) == 8)
+        for frame_id, stream in self.streams.items():
+            rows = np.flatnonzero(plain & (ids == frame_id))
+            if rows.size == 0:
+                continue
+            payload = np.asarray(data)[rows, :8]
+            ok = e2e.crc_ok_rows(frame_id, payload)
+            values = [None] * rows.size
+            if stream.read_rows is not None and ok.any():
+                good = np.flatnonzero(ok)
+                for j, v in zip(good.tolist(), stream.read_rows(payload[good])):
+                    values[j] = v
+            out.update(zip(rows.tolist(), zip(ok.tolist(), values)))
+        return out
+
     @property
     def rejected_total(self) -> int:
         return sum(self.rejected.values())
@@ -224,7 +295,9 @@ class InputDecoder:
         elif len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
             return False
-        if not stream.crc_ok(data):
+        # (crc_ok, values) of a replayed frame, checked and decoded in bulk (screen)
+        screened = getattr(msg, "screened", None) if self.verifier is None else None
+        if not (screened[0] if screened is not None else stream.crc_ok(data)):
             self._reject("crc")
             return False
         if not timed:
@@ -259,7 +332,7 @@ class InputDecoder:
             step = 1 + alive.last_lost
         else:
             step = None
-        values = self._decode(stream, data)
+        values = screened[1] if screened is not None and screened[1] is not None else self._decode(stream, data)
         if values is None:
             alive.last_counter = previous
             self._reject("decode")

@@ -347,3 +347,20 @@ def test_crc_checker_equals_check_crc():
                     data = bytes(b ^ (1 << bit % 8) if k == bit // 8 else b for k, b in enumerate(data))
             assert check(data) == e2e.check_crc(data_id, data)
             assert check(bytearray(data)) == e2e.check_crc(data_id, data)
+
+
+def test_crc_ok_rows_equals_check_crc():
+    """e2e.crc_ok_rows (a replay's frames in bulk) gives check_crc's verdict on every 8-byte row:
+    protected, one bit flipped, random."""
+    import numpy as np
+    rng = np.random.default_rng(7)
+    for data_id in (0x000, 0x100, 0x101, 0x7FF, 0xFFFF):
+        rows = rng.integers(0, 256, (3000, 8), dtype=np.uint8)
+        for k in range(0, 3000, 2):
+            rows[k] = np.frombuffer(e2e.protect(data_id, rows[k].tobytes()), np.uint8)
+            if k % 4 == 0:
+                bit = int(rng.integers(64))
+                rows[k, bit // 8] ^= 1 << bit % 8
+        got = e2e.crc_ok_rows(data_id, rows)
+        assert got.tolist() == [e2e.check_crc(data_id, r.tobytes()) for r in rows]
+        assert 600 < got.sum() < 1000          # the protected, unflipped half of the rows

@@ -17,7 +17,7 @@ from hypothesis import given, settings, strategies as st
 
 import dbc
 from dbc import e2e
-from ecu.frames import MIN_PAIRS, InputDecoder, range_checks
+from ecu.frames import MIN_PAIRS, InputDecoder, range_checks, rows_reader, signal_reader
 
 CYCLE = 0.01
 ENG, ISG = 0x100, 0x101
@@ -367,3 +367,59 @@ def test_conflict_monitor_counts_the_window():
             active = False
         assert (mon.n, mon.active, mon.raised, list(mon.flags)) == (n, active, raised, list(window))
     assert raised > 3
+
+
+# ---- a replay's frames checked and decoded in bulk (InputDecoder.screen) ------------------------
+
+def test_rows_reader_equals_signal_reader():
+    """rows_reader decodes a batch of payloads to signal_reader's values, of the same Python types
+    (ints stay ints, raw·scale + offset rounded alike): signed, unsigned, int and float factors."""
+    import numpy as np
+    text = dbc.DBC_PATH.read_text() + """
+BO_ 1536 Mixed: 8 PLANT
+ SG_ Signed12 : 0|12@1- (3,-7) [-10000|10000] "" ECU
+ SG_ Unsigned9 : 12|9@1+ (1,0.5) [0|600] "" ECU
+ SG_ Scaled20 : 21|20@1- (0.001953125,-100.25) [-3000|3000] "" ECU
+ SG_ Bit : 41|1@1+ (1,0) [0|1] "" ECU
+ SG_ Odd : 42|22@1+ (0.1,3) [0|500000] "" ECU
+"""
+    db = cantools.database.load_string(text, database_format="dbc")
+    rows = np.random.default_rng(3).integers(0, 256, (2000, 8), dtype=np.uint8)
+    checked = 0
+    for msg in db.messages:
+        read, read_rows = signal_reader(msg), rows_reader(msg)
+        if read is None:
+            assert read_rows is None
+            continue
+        for row, got in zip(rows, read_rows(rows)):
+            want = read(row.tobytes())
+            assert got == want and [type(v) for v in got.values()] == [type(v) for v in want.values()]
+        checked += 1
+    assert checked >= 3
+
+
+def test_screened_frames_are_accepted_and_rejected_as_plain_ones(db):
+    """Frames carrying InputDecoder.screen's bulk results (tools.replay's LogFrame) give the
+    samples and the rejection counts of the same frames without them: valid, a bad CRC, an
+    out-of-range value, a wrong DLC, an unknown ID."""
+    import numpy as np
+    from tools.replay import LogFrame
+    from tools.logio.base import KIND_DATA
+    narrow = _narrow_dbc()
+    msgs = [m for k in range(60) for m in cycle_frames(narrow, k)]
+    msgs[41] = frame(ENG, bytes([msgs[41].data[0] ^ 1]) + bytes(msgs[41].data[1:]), msgs[41].timestamp)
+    msgs[52] = frame(ENG, payload(narrow, dbc.ENGINE_DATA, 26, EngineSpeed=-500.0), msgs[52].timestamp)
+    msgs.insert(30, frame(0x123, bytes(8), msgs[30].timestamp))
+    msgs.insert(70, frame(ISG, bytes(6), msgs[70].timestamp))
+    plain, bulk = InputDecoder(narrow), InputDecoder(narrow)
+    rows = np.zeros((len(msgs), 8), np.uint8)
+    for i, m in enumerate(msgs):
+        rows[i, :len(m.data)] = np.frombuffer(bytes(m.data), np.uint8)
+    screened = bulk.screen(np.array([m.arbitration_id for m in msgs]), np.zeros(len(msgs), bool),
+                           np.ones(len(msgs), bool), np.array([m.dlc for m in msgs]), rows)
+    assert len(screened) == len(msgs) - 2 and sum(not ok for ok, _ in screened.values()) == 1
+    logged = [LogFrame(m.timestamp, m.arbitration_id, False, KIND_DATA, m.dlc, bytes(m.data), screened.get(i))
+              for i, m in enumerate(msgs)]
+    want, got = run(plain, msgs), run(bulk, logged)
+    assert got == want and len(want) == 60     # (a rejected frame leaves its partner a partial sample)
+    assert bulk.rejected == plain.rejected == Counter(crc=1, range=1, dlc=1, unknown_id=1)

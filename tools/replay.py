@@ -93,17 +93,22 @@ class LogFrame:
     reads (a can.Message costs 4x as much to make, and a log holds millions)."""
 
     __slots__ = ("timestamp", "arbitration_id", "is_extended_id", "is_error_frame", "is_remote_frame", "is_fd",
-                 "dlc", "data")
+                 "dlc", "data", "screened")
 
-    def __init__(self, timestamp, arbitration_id, is_extended_id, kind, dlc, data):
+    def __init__(self, timestamp, arbitration_id, is_extended_id, kind, dlc, data, screened=None):
         self.timestamp, self.arbitration_id, self.is_extended_id = timestamp, arbitration_id, is_extended_id
         self.is_error_frame, self.is_remote_frame, self.is_fd = kind == KIND_ERROR, kind == KIND_REMOTE, kind == KIND_FD
         self.dlc, self.data = dlc, data
+        self.screened = screened     # (CRC ok, decoded values) from InputDecoder.screen, or None
 
 
-def _frames(chunk, ignored_ids=frozenset()):
+def _frames(chunk, ignored_ids=frozenset(), decoder=None):
     """(timestamp, frame) for each row of the chunk with a finite timestamp, in log order; frame is
-    None for a classic data frame on a standard ID in `ignored_ids` (counted, never decoded)."""
+    None for a classic data frame on a standard ID in `ignored_ids` (counted, never decoded).
+    decoder: an ecu.frames.InputDecoder whose input frames are checked and decoded in bulk for
+    the chunk (InputDecoder.screen; the frames carry the results)."""
+    screened = {} if decoder is None else decoder.screen(chunk.arbitration_id, chunk.is_extended,
+                                                         chunk.kind == KIND_DATA, chunk.dlc, chunk.data)
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
     rows, width = chunk.data.tobytes(), chunk.data.shape[1]     # row i: rows[i·width:(i+1)·width]
     long_payloads = chunk.long_payloads
@@ -118,7 +123,7 @@ def _frames(chunk, ignored_ids=frozenset()):
             start = i * width
             payload = rows[start:start + min(dlc, width)] if kind == KIND_DATA and i not in long_payloads \
                 else chunk.payload(i)           # (data[i, :dlc].tobytes(), without numpy per frame)
-            yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload)
+            yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload, screened.get(i))
 
 
 class Analyzer:
@@ -226,7 +231,7 @@ class Analyzer:
         next_tick = None                     # t0 + (k + 0.5)·tick: drains the frames stamped up to it
         for chunk in chunks:
             self.extract.feed(chunk)
-            for t, msg in _frames(chunk, ignored):
+            for t, msg in _frames(chunk, ignored, svc.decoder):
                 if t0 is None:
                     t0, next_tick = t, t + 0.5 * tick_s
                 while t > next_tick:
