@@ -105,7 +105,7 @@ def signal_reader(message):
 
 def rows_reader(message):
     """signal_reader's decoding for the rows of an (n, 8) uint8 array at once: ``read_rows(rows)
-    -> [{signal: value}, …]``, each dict equal to read(row) in numbers and types (raw·scale
+    -> ([{signal: value}, …], {signal: numpy column})``, each dict equal to read(row) in numbers and types (raw·scale
     computed in the type Python's arithmetic takes: int64 for int factors, else float64, then +
     offset likewise; two separate IEEE operations either way).  None where signal_reader is, for
     a message that is not 8 bytes, or where int64 could overflow (a raw of over 32 bits, an
@@ -119,9 +119,9 @@ def rows_reader(message):
                                       for v in (scale, offset)):
             return None
 
-    def read_rows(rows) -> list[dict]:
+    def read_rows(rows) -> tuple[list[dict], dict]:
         payload = np.ascontiguousarray(rows, dtype=np.uint8).reshape(-1, 8).view("<u8").ravel()
-        columns = []
+        columns, arrays = [], {}
         for name, start, mask, sign, span, scale, offset in fields:
             raw = ((payload >> np.uint64(start)) & np.uint64(mask)).astype(np.int64)
             if sign:
@@ -129,9 +129,10 @@ def rows_reader(message):
             value = raw * scale if isinstance(scale, int) else raw.astype(np.float64) * scale
             value = value + offset if isinstance(offset, int) or value.dtype == np.float64 \
                 else value.astype(np.float64) + offset
+            arrays[name] = value
             columns.append(value.tolist())
         names = [f[0] for f in fields]
-        return [dict(zip(names, row)) for row in zip(*columns)]
+        return [dict(zip(names, row)) for row in zip(*columns)], arrays
 
     return read_rows
 
@@ -225,10 +226,11 @@ class InputDecoder:
     def screen(self, arbitration_id, is_extended, kind_is_data, dlc, data) -> dict:
         """For a replay of recorded frames: the CRC check and the decoding of the input frames
         among the rows of these arrays (numpy; data (n, 8) uint8), done in bulk, as {row:
-        (crc_ok, values)}; values None where the CRC fails or the message needs cantools.
-        accept() takes them from a frame's ``screened`` attribute instead of computing them: the
-        same pure functions of the payload (e2e.crc_ok_rows, rows_reader), every other check and
-        all the state as for any frame.  {} with a SecOC verifier (it rewrites the payload)."""
+        (crc_ok, values, in_range)}; values and in_range None where the CRC fails or the message
+        needs cantools.  accept() takes them from a frame's ``screened`` attribute instead of
+        computing them: the same pure functions of the payload (e2e.crc_ok_rows, rows_reader,
+        _in_range's comparisons on the columns), every other check and all the state as for any
+        frame.  {} with a SecOC verifier (it rewrites the payload)."""
         import numpy as np
         out = {}
         if self.verifier is not None:
@@ -241,12 +243,20 @@ class InputDecoder:
                 continue
             payload = np.asarray(data)[rows, :8]
             ok = e2e.crc_ok_rows(frame_id, payload)
-            values = [None] * rows.size
+            values, in_range = [None] * rows.size, [None] * rows.size
             if stream.read_rows is not None and ok.any():
                 good = np.flatnonzero(ok)
-                for j, v in zip(good.tolist(), stream.read_rows(payload[good])):
-                    values[j] = v
-            out.update(zip(rows.tolist(), zip(ok.tolist(), values)))
+                dicts, columns = stream.read_rows(payload[good])
+                fine = np.ones(good.size, bool)
+                with np.errstate(invalid="ignore"):
+                    for name, lo, hi in stream.range_checks:    # as _in_range, on the columns
+                        v = columns.get(name)
+                        if v is not None:
+                            fine &= np.isfinite(v) & (v >= lo if lo is not None else True) \
+                                & (v <= hi if hi is not None else True)
+                for j, d, f in zip(good.tolist(), dicts, fine.tolist()):
+                    values[j], in_range[j] = d, f
+            out.update(zip(rows.tolist(), zip(ok.tolist(), values, in_range)))
         return out
 
     @property
@@ -332,12 +342,15 @@ class InputDecoder:
             step = 1 + alive.last_lost
         else:
             step = None
-        values = screened[1] if screened is not None and screened[1] is not None else self._decode(stream, data)
+        if screened is not None and screened[1] is not None:
+            values, in_range = screened[1], screened[2]
+        else:
+            values, in_range = self._decode(stream, data), None
         if values is None:
             alive.last_counter = previous
             self._reject("decode")
             return False
-        if stream.range_checks and not self._in_range(stream, values):
+        if stream.range_checks and not (in_range if in_range is not None else self._in_range(stream, values)):
             alive.last_counter = previous       # as if lost: the next frame is not "repeated"
             self._reject("range")
             return False

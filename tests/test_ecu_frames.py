@@ -391,7 +391,7 @@ BO_ 1536 Mixed: 8 PLANT
         if read is None:
             assert read_rows is None
             continue
-        for row, got in zip(rows, read_rows(rows)):
+        for row, got in zip(rows, read_rows(rows)[0]):
             want = read(row.tobytes())
             assert got == want and [type(v) for v in got.values()] == [type(v) for v in want.values()]
         checked += 1
@@ -417,7 +417,8 @@ def test_screened_frames_are_accepted_and_rejected_as_plain_ones(db):
         rows[i, :len(m.data)] = np.frombuffer(bytes(m.data), np.uint8)
     screened = bulk.screen(np.array([m.arbitration_id for m in msgs]), np.zeros(len(msgs), bool),
                            np.ones(len(msgs), bool), np.array([m.dlc for m in msgs]), rows)
-    assert len(screened) == len(msgs) - 2 and sum(not ok for ok, _ in screened.values()) == 1
+    assert len(screened) == len(msgs) - 2 and sum(not ok for ok, _, _ in screened.values()) == 1
+    assert sum(fine is False for _, _, fine in screened.values()) == 1      # the -500 rpm
     logged = [LogFrame(m.timestamp, m.arbitration_id, False, KIND_DATA, m.dlc, bytes(m.data), screened.get(i))
               for i, m in enumerate(msgs)]
     want, got = run(plain, msgs), run(bulk, logged)
