@@ -57,7 +57,7 @@ def _config(args) -> dict:
             "load_rates": (2000, 8750) if quick else LOAD_RATES, "load_seconds": 1.0 if quick else 2.0,
             "udp_rates": () if quick else (64000, 96000),
             "frames": args.frames or (20_000 if quick else 2_000_000 if long else 1_000_000),
-            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 20,
+            "cantools_frames": 20_000 if quick else None, "analysis_starts": 2 if quick else 40,
             "secoc_frames": 2_000 if quick else 20_000, "secoc_repeat": 3 if quick else 7,
             "store_writes": 200 if quick else 2000,
             "memory_starts": 40 if quick else 1000,

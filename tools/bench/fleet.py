@@ -10,7 +10,8 @@ figure; the machine is shared, so compare within the run):
 
 * throughput (starts/s) on 1 and 2 pool workers over the same ``throughput_logs`` logs, the
   speed-up and the efficiency (speed-up / workers);
-* the cost per start (wall, and the workers' CPU) at each of ``sizes`` logs on 2 workers;
+* the cost per start (wall, and the workers' CPU) at each of ``sizes`` logs on 2 workers, the
+  run of the least worker CPU of ``repeats``;
 * every worker's peak RSS (VmHWM) after the smallest and after the largest run;
 * the Dask LocalCluster (2 processes, 1 thread each) against the pool on the same logs, in
   the same batches (tools.fleet.engines.batches), at least DASK_REPEATS runs each: wall min
@@ -26,6 +27,7 @@ workers get no more CPU than the machine gives, so the speed-up is read beside i
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -117,9 +119,15 @@ def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, 
                              "speedup": round(two["starts_per_s"] / one["starts_per_s"], 3),
                              "efficiency": round(two["starts_per_s"] / one["starts_per_s"] / 2, 3)}
         per_size, cache = [], tmp / "bench.cache.sqlite"
-        for n in sizes:        # the largest with the cache: it is also the re-run's first run
-            per_size.append(_measure(run_fleet(entries[:n], cache if n == max(sizes) else None, executor=ex2),
-                                     f"{n} logs"))
+        for n in sizes:
+            # the least worker CPU of `repeats` runs (the other processes of a shared machine only
+            # add to it: one 1,000-log run varied by 10 %); the largest's first run with the cache,
+            # as the re-run's first run, the others without (they would read the cache)
+            tries = [_measure(run_fleet(entries[:n], cache if n == max(sizes) and k == 0 else None, executor=ex2),
+                              f"{n} logs") for k in range(repeats)]
+            best = min(tries, key=lambda m: m["worker_cpu_ms_per_start"] or math.inf)
+            per_size.append({**best, "first_run_wall_s": tries[0]["wall_s"],
+                             "worker_cpu_ms_per_start_runs": [m["worker_cpu_ms_per_start"] for m in tries]})
         out["sizes"] = per_size
         ex1.shutdown()
         out["dask"] = _dask_vs_pool(entries[:throughput_logs], ex2, warm, max(DASK_REPEATS, repeats))
@@ -131,7 +139,7 @@ def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, 
     t0 = time.perf_counter()
     write_table(run_fleet(entries, cache).rows, table)
     rerun_s = time.perf_counter() - t0
-    first_s = per_size[-1]["wall_s"]
+    first_s = per_size[-1]["first_run_wall_s"]          # (the run that filled the cache)
     cli = run_child([PY, "-m", "tools.fleet", str(root), "--out", str(table), "--cache", str(cache), "-q"])
     cli_first_s = first_s + up2          # a CLI first run pays the pool's start-up too
     out["rerun"] = {"logs": len(entries), "first_s": first_s, "rerun_in_process_s": round(rerun_s, 3),

@@ -154,7 +154,12 @@ def offline_analysis(tmp: Path, starts: int) -> dict:
     out = {"starts": starts, "log_frames": sum(1 for _ in open(log, "rb")), "plant_log": plant}
     res = None
     if (ROOT / "tools" / "analyze.py").exists():
-        res = run_child([PY, "-m", "tools.analyze", str(log), "--json", str(tmp / "analyze.json"), "-q"])
+        # the least CPU of 3 runs (of 1 for a quick run): as the 1-start log's fixed cost below, so
+        # that the CPU a start adds is not the difference of one busy and one quiet run
+        runs = [run_child([PY, "-m", "tools.analyze", str(log), "--json", str(tmp / "analyze.json"), "-q"])
+                for _ in range(3 if starts > 2 else 1)]
+        res = min(runs, key=lambda r: (r["rc"] != 0, r["cpu_s"]))
+        out["runs_cpu_s"] = [r["cpu_s"] for r in runs]
         out["tool"] = "python -m tools.analyze"
         if res["rc"] != 0:
             out["tools_analyze_failed"], res = res, None
