@@ -7,7 +7,7 @@ import random
 import pytest
 
 import dbc
-from ecu.frames import signal_reader
+from ecu.payload import signal_reader
 from ecu.pipeline import EcuPipeline
 from ecu.service import EcuService
 from plant.__main__ import main as plant_main

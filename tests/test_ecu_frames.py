@@ -17,7 +17,8 @@ from hypothesis import given, settings, strategies as st
 
 import dbc
 from dbc import e2e
-from ecu.frames import MIN_PAIRS, InputDecoder, range_checks, rows_reader, signal_reader
+from ecu.frames import MIN_PAIRS, InputDecoder
+from ecu.payload import range_checks, rows_reader, signal_reader
 
 CYCLE = 0.01
 ENG, ISG = 0x100, 0x101
@@ -110,7 +111,7 @@ def test_every_rejection_reason_is_counted_and_none_reaches_a_sample():
     for _, m in bad:
         assert dec.accept(m, t) is False
     # decode failures: cantools raising on an otherwise valid frame (the message's fast reader
-    # left out, as for a message it cannot read: ecu.frames.signal_reader)
+    # left out, as for a message it cannot read: ecu.payload.signal_reader)
     original, reader = db.decode_message, dec.streams[ENG].read
     db.decode_message = lambda *a, **k: (_ for _ in ()).throw(ValueError("boom"))
     dec.streams[ENG].read = None
@@ -132,7 +133,7 @@ def test_every_rejection_reason_is_counted_and_none_reaches_a_sample():
 
 
 def test_range_checks_leave_out_only_signals_that_cannot_fail():
-    """frames.range_checks names every signal a payload can put out of its DBC range: random
+    """payload.range_checks names every signal a payload can put out of its DBC range: random
     payloads decode the others within range; a narrowed or IEEE float signal is checked."""
     rng = random.Random(11)
     for db, speed_checked in ((dbc.load(), False), (_narrow_dbc(), True), (_narrow_dbc(float_speed=True), True)):
