@@ -147,6 +147,7 @@ def discretise(a, b, g, qc, h: float, method: str):
 
 
 _DISCRETE: dict = {}          # discretised(): (A, B, G, Qc, h, method) bytes → (Φ, Γ, Q, Φᵀ)
+_STEP_FORMS: dict = {}        # Eskf._step_matrices: (id of a _DISCRETE entry, ts) → its step form
 _DISCRETE_MAX = 512
 
 
@@ -160,6 +161,7 @@ def discretised(a, b, g, qc, h: float, method: str):
     if mats is None:
         if len(_DISCRETE) >= _DISCRETE_MAX:
             _DISCRETE.clear()
+            _STEP_FORMS.clear()                 # (keyed by the ids of the entries just dropped)
         phi, gam, q = discretise(a, b, g, qc, h, method)
         mats = (phi, gam, q, phi.T)
         for x in mats:
@@ -291,13 +293,20 @@ class Eskf:
         if mats is None:
             if len(self._step_cache) > 256:
                 self._step_cache.clear()
-            phi, gam, q, _ = self._matrices(seg, ts)
-            d = np.ones(6)
-            d[4:] = 1.0 / ts
-            m = np.hstack([phi[:, :4], gam]) * d[:, None]
-            phi4 = np.ascontiguousarray(m[:, :4])
-            mats = (m, phi4, q * np.outer(d, d), phi4.T)
-            self._step_cache[key] = mats
+            shared = self._matrices(seg, ts)
+            form_key = (id(shared), ts)         # shared by every filter, as discretised()'s matrices
+            mats = _STEP_FORMS.get(form_key)
+            if mats is None or mats[4] is not shared:
+                phi, gam, q, _ = shared
+                d = np.ones(6)
+                d[4:] = 1.0 / ts
+                m = np.hstack([phi[:, :4], gam]) * d[:, None]
+                phi4 = np.ascontiguousarray(m[:, :4])
+                qd = q * np.outer(d, d)
+                for x in (m, phi4, qd):
+                    x.setflags(write=False)
+                mats = _STEP_FORMS[form_key] = (m, phi4, qd, phi4.T, shared)
+            mats = self._step_cache[key] = mats[:4]
         return mats
 
     def _predict(self, ts: float, u: np.ndarray, n_sub: int):
