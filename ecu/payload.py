@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 
 def _signal_fields(message):
     """(name, start, mask, sign bit, span, scale, offset) of each signal (see signal_reader),
@@ -55,7 +57,6 @@ def rows_reader(message):
     offset likewise; two separate IEEE operations either way).  None where signal_reader is, for
     a message that is not 8 bytes, or where int64 could overflow (a raw of over 32 bits, an
     integer factor beyond 2^20)."""
-    import numpy as np
     fields = _signal_fields(message)
     if fields is None or message.length != 8:
         return None
