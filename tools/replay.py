@@ -102,18 +102,25 @@ class LogFrame:
         self.screened = screened     # (CRC ok, decoded values) from InputDecoder.screen, or None
 
 
+SCREEN_ROWS = 4096         # _frames: rows screened at once (64K-frame chunks held ~20 MB of decoded values)
+
+
 def _frames(chunk, ignored_ids=frozenset(), decoder=None):
     """(timestamp, frame) for each row of the chunk with a finite timestamp, in log order; frame is
     None for a classic data frame on a standard ID in `ignored_ids` (counted, never decoded).
-    decoder: an ecu.frames.InputDecoder whose input frames are checked and decoded in bulk for
-    the chunk (InputDecoder.screen; the frames carry the results)."""
-    screened = {} if decoder is None else decoder.screen(chunk.arbitration_id, chunk.is_extended,
-                                                         chunk.kind == KIND_DATA, chunk.dlc, chunk.data)
+    decoder: an ecu.frames.InputDecoder whose input frames are checked and decoded in bulk, a
+    block of SCREEN_ROWS rows at a time (InputDecoder.screen; the frames carry the results; a
+    block's decoded values are what the replay holds beyond the frames it is at)."""
+    screened, base = {}, 0
     ts, ids, ext = chunk.timestamp.tolist(), chunk.arbitration_id.tolist(), chunk.is_extended.tolist()
     rows, width = chunk.data.tobytes(), chunk.data.shape[1]     # row i: rows[i·width:(i+1)·width]
     long_payloads = chunk.long_payloads
     isfinite = math.isfinite
     for i, (kind, dlc) in enumerate(zip(chunk.kind.tolist(), chunk.dlc.tolist())):
+        if decoder is not None and i % SCREEN_ROWS == 0:
+            block = slice(i, i + SCREEN_ROWS)
+            screened, base = decoder.screen(chunk.arbitration_id[block], chunk.is_extended[block],
+                                            chunk.kind[block] == KIND_DATA, chunk.dlc[block], chunk.data[block]), i
         t = ts[i]
         if not isfinite(t):
             continue
@@ -123,7 +130,7 @@ def _frames(chunk, ignored_ids=frozenset(), decoder=None):
             start = i * width
             payload = rows[start:start + min(dlc, width)] if kind == KIND_DATA and i not in long_payloads \
                 else chunk.payload(i)           # (data[i, :dlc].tobytes(), without numpy per frame)
-            yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload, screened.get(i))
+            yield t, LogFrame(t, ids[i], ext[i], kind, dlc, payload, screened.get(i - base))
 
 
 class Analyzer:
