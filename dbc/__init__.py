@@ -11,10 +11,13 @@ import enum
 import functools
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 # cantools (and through it python-can, which imports asammdf when it is installed: 0.3 s) is
 # imported where a DBC is loaded, so that what needs only the names and errors starts fast
 # (tools.fleet's re-run, when every log is in its cache, loads no DBC)
+if TYPE_CHECKING:
+    import cantools
 
 __all__ = [
     "DBC_PATH", "DbcError", "load", "cycle_time_s", "check_input_cycles", "require_messages",

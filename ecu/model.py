@@ -12,7 +12,7 @@ only put on the twist (see `isg_damping` below).  The damper torque is T(θ) + C
 teeth are in contact: the plant's true damper torque includes the damping term (C·θ̇ peaks at
 ~15 N·m during a start), which an undamped model can only follow through the dynamics
 (15-drivetrain sweep, clean, first start: RMSE 1.12 → 0.91 % of the peak, see
-ecu.eskf.damped).  They give the
+ecu.discrete.damped).  They give the
 torque of the chain as a function of its total twist θ_shf (lash + elastic twist):
     e = dead-zone(θ_shf, θg)                     (no torque while the teeth are in the gap)
     T = Keq1·e                   for |e| ≤ e_b   (damper stage 1)

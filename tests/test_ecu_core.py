@@ -6,7 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from ecu.eskf import Eskf, EskfTuning, discretise, segment_model
+from ecu.discrete import discretise, segment_model
+from ecu.eskf import Eskf, EskfTuning
 from ecu.sample import Sample
 from ecu.learning import two_dof_mode
 from ecu.model import DrivetrainModel

@@ -10,7 +10,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("dbc", "ecu", "plant", "tools")
 # the pure numeric core of the ECU: no I/O edge, no bus
-ECU_CORE = ("ecu", "ecu.arrays", "ecu.sample", "ecu.resample", "ecu.identify", "ecu.model", "ecu.eskf", "ecu.cwt", "ecu.kernels", "ecu.lost_samples",
+ECU_CORE = ("ecu", "ecu.arrays", "ecu.sample", "ecu.resample", "ecu.identify", "ecu.model", "ecu.discrete", "ecu.payload", "ecu.eskf", "ecu.cwt", "ecu.kernels", "ecu.lost_samples",
             "ecu.learning", "ecu.analysis", "ecu.startup", "ecu.pipeline")
 ECU_EDGES = ("ecu.frames", "ecu.service", "ecu.store", "ecu.__main__", "can")
 # package -> the packages of this repository it must not import
