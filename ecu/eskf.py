@@ -129,8 +129,8 @@ class Eskf:
         self._bounds_sorted = all(a <= b for a, b in zip(self._bounds, self._bounds[1:]))
         # per segment (slope, offset, C_s): the chain torque T(θ) + C_s·θ̇ without re-deriving C_s
         self._chain = [(slope, offset, segment_damping(model, slope)) for _, _, slope, offset in self._segments]
-        self._cache: dict = {}
-        self._step_cache: dict = {}
+        # the matrices this filter uses, one lookup by the exact interval per step (computed, or
+        # taken from the ones every filter of the process shares, ecu.discrete, on first use)
         self._steps_by_ts: dict = {}   # ts → per segment, _step_matrices(seg, ts) (None until used)
         self._subs_by_h: dict = {}     # h → per segment, _matrices(seg, h) (None until used)
         self._spans: dict = {}         # ts → (ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals
@@ -164,9 +164,10 @@ class Eskf:
 
     def warm(self, ts: float) -> None:
         """Precompute the matrices of every segment for interval ts (keeps scipy off the tick)."""
+        steps, subs = self._per_segment(self._steps_by_ts, ts), self._per_segment(self._subs_by_h, ts / SUBSTEPS)
         for seg in range(len(self._segments)):
-            self._step_matrices(seg, ts)
-            self._matrices(seg, ts / SUBSTEPS)
+            steps[seg] = self._step_matrices(seg, ts)
+            subs[seg] = self._matrices(seg, ts / SUBSTEPS)
 
     def segment(self, theta: float) -> int:
         """Index of the chain segment of twist θ (rad): the first whose upper bound exceeds θ
@@ -189,27 +190,14 @@ class Eskf:
         return mats
 
     def _matrices(self, seg: int, h: float):
-        """Φ, Γ, Q of segment seg over h (s), and Φᵀ (cached by h to 1 ns)."""
-        key = (seg, round(h, 9))
-        mats = self._cache.get(key)
-        if mats is None:
-            if len(self._cache) > 256:
-                self._cache.clear()
-            _, _, slope, offset = self._segments[seg]
-            a, b, g = segment_model(self.model, slope, offset)
-            mats = self._cache[key] = discretised(a, b, g, self._qc, h, self.tuning.discretisation)
-        return mats
+        """Φ, Γ, Q of segment seg over h (s), and Φᵀ (ecu.discrete.discretised)."""
+        _, _, slope, offset = self._segments[seg]
+        a, b, g = segment_model(self.model, slope, offset)
+        return discretised(a, b, g, self._qc, h, self.tuning.discretisation)
 
     def _step_matrices(self, seg: int, ts: float):
-        """One whole step's Φ, Γ, Q in the form the step uses (ecu.discrete.step_form), cached by
-        segment and interval."""
-        key = (seg, round(ts, 9))
-        mats = self._step_cache.get(key)
-        if mats is None:
-            if len(self._step_cache) > 256:
-                self._step_cache.clear()
-            mats = self._step_cache[key] = step_form(self._matrices(seg, ts), ts)
-        return mats
+        """One whole step's Φ, Γ, Q in the form the step uses (ecu.discrete.step_form)."""
+        return step_form(self._matrices(seg, ts), ts)
 
     def _predict(self, ts: float, u: np.ndarray, n_sub: int):
         s = np.zeros(6)

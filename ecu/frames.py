@@ -212,7 +212,7 @@ class InputDecoder:
         elif len(data) != 8 or msg.dlc != 8:
             self._reject("dlc")
             return False
-        # (crc_ok, values) of a replayed frame, checked and decoded in bulk (screen)
+        # (crc_ok, values, in_range) of a replayed frame, checked and decoded in bulk (screen)
         screened = getattr(msg, "screened", None) if self.verifier is None else None
         if not (screened[0] if screened is not None else stream.crc_ok(data)):
             self._reject("crc")

@@ -99,7 +99,7 @@ class LogFrame:
         self.timestamp, self.arbitration_id, self.is_extended_id = timestamp, arbitration_id, is_extended_id
         self.is_error_frame, self.is_remote_frame, self.is_fd = kind == KIND_ERROR, kind == KIND_REMOTE, kind == KIND_FD
         self.dlc, self.data = dlc, data
-        self.screened = screened     # (CRC ok, decoded values) from InputDecoder.screen, or None
+        self.screened = screened     # (CRC ok, decoded values, in range) from InputDecoder.screen, or None
 
 
 SCREEN_ROWS = 4096         # _frames: rows screened at once (64K-frame chunks held ~20 MB of decoded values)
