@@ -231,13 +231,18 @@ def require_dask():
 
 def local_cluster(workers: int | None = None):
     """A dask.distributed LocalCluster of worker processes, one thread each, without what only
-    a dashboard shows (LOCAL_CLUSTER_CONFIG)."""
+    a dashboard shows (LOCAL_CLUSTER_CONFIG).  Its processes log only what is CRITICAL: when the
+    cluster closes, a worker's heartbeat can still reach for the scheduler that went first and log
+    "Failed to communicate with scheduler during heartbeat" with its traceback at ERROR (a race
+    in distributed's shutdown, seen once in tools.bench --quick), while what a run must know comes
+    back through the client anyway (a task's failure is its log's error row, a dead worker's batch
+    runs again)."""
     import logging
     distributed = require_dask()
     import dask
     with dask.config.set(LOCAL_CLUSTER_CONFIG):   # the nannies pass it on to their workers
         return distributed.LocalCluster(n_workers=max(1, workers or os.cpu_count() or 1), threads_per_worker=1,
-                                        processes=True, dashboard_address=None, silence_logs=logging.ERROR)
+                                        processes=True, dashboard_address=None, silence_logs=logging.CRITICAL)
 
 
 def dask_results(tasks: list, address: str = "local", workers: int | None = None, client=None,
