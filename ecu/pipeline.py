@@ -112,6 +112,7 @@ class EcuPipeline:
         self.reports: deque[StartReport] = deque(maxlen=self.keep_reports)
         self._initialised = False
         self._clock = 0.0
+        self._t_origin = None                  # the first sample's t: the detector's clock counts from it
         self._flank = 0.0
         self._history = deque(maxlen=256)       # recent samples, for the pre-trigger part
         self._window = None
@@ -178,10 +179,16 @@ class EcuPipeline:
                 return events               # the estimate starts from a complete sample
             self.eskf.reset(sample.engine_speed, sample.isg_speed)
             self._initialised = True
-            self._clock = sample.t
+            # (after a restart, the time since the first sample: the clock stays continuous)
+            if self._t_origin is None:
+                self._t_origin = sample.t
+            self._clock = sample.t - self._t_origin
         else:
             # the detector runs on the samples' own clock (sequence × cycle), not on arrival
-            # times, so jitter cannot move a start window by a sample
+            # times, so jitter cannot move a start window by a sample; and from the first sample,
+            # not from the log's epoch, so that the same frames give the same windows whenever they
+            # were recorded (at 3.5e7 s, ~1 year, a double resolves 7.5e-9 s: summed from there, the
+            # 10 ms steps crossed the 0.1 s rest hold a sample early or late by the date alone)
             self._clock += sample.dt
         cycle = sample.cycle or self.cycle_s or sample.dt
         if cycle != self.cycle_s:

@@ -158,6 +158,24 @@ def test_a_directory_is_one_recording_per_file(log2, tmp_path):
     assert res["frames"]["read"] == 2 * 1536
 
 
+def test_the_same_frames_recorded_on_another_date_give_the_same_results(log2, ref2, tmp_path):
+    """A log's clock is an epoch (a candump of today reads 1.77e9 s): the frames of log2 stamped a
+    year and 41 years later give the same windows and numbers; only the times move."""
+    import re
+    stamp = re.compile(rb"^\((\d+)\.(\d+)\)", re.M)
+    for days in (400, 15000):
+        moved = tmp_path / f"moved{days}.log"
+        moved.write_bytes(stamp.sub(lambda m: b"(%d.%s)" % (int(m.group(1)) + days * 86400, m.group(2)),
+                                    log2.read_bytes()))
+        res = analyze(tmp_path, moved)[3]
+        assert len(res["starts"]) == len(ref2["starts"]) == 2
+        for got, ref in zip(res["starts"], ref2["starts"]):
+            for key in ("t_start", "t_end"):
+                assert got[key] - days * 86400 == pytest.approx(ref[key], abs=1e-5)
+            same = {k: v for k, v in comparable(got).items() if k not in ("t_start", "t_end")}
+            assert same == {k: v for k, v in comparable(ref).items() if k not in ("t_start", "t_end")}
+
+
 def close(a, b, rel=1e-9):
     """Two start entries agree to rel in every number (the resampling's spline is exact at its
     knots up to rounding)."""
