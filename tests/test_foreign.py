@@ -38,24 +38,24 @@ def run(name: str, tmp_path, *extra: str, blind: bool = False) -> tuple[dict, di
 # simulator's own 1 kHz torques give −4.6 / −6.6 % for these two.
 MEASURED = {
     "simA05_case05_f16p80_1start_clean": (0.20, 0.27, 1.50, 0.00, 3.93, 3.51),   # engine 10 ms, motor 5 ms
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.32, 0.98, 0.00, 4.33, 2.14),   # both 10 ms
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.28, 0.53, 0.01, 4.82, 1.57),   # both 10 ms
     # no gear lash in the design data: every unfired row in the ISG fit (ecu.analysis.learn; with
     # the loaded rows alone this start's natural frequency was 4.82 % off, Keq 5.72, J_ICE 16.5)
-    "simA07_case07_f20p00_1start_noisy": (0.00, 0.03, 0.85, 0.04, 3.66, 0.17),
+    "simA07_case07_f20p00_1start_noisy": (0.00, 0.03, 0.78, 0.04, 3.73, 0.26),
 }
 
 
 # --no-estimate-timing: the timestamps taken as the sample instants
 MEASURED_NO_TIMING = {
     "simA05_case05_f16p80_1start_clean": (0.20, 0.04, 2.92, 0.10, 8.62, 1.85),
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.20, 9.81, 0.00, 3.27, 11.27),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.09, 8.74, 0.01, 2.11, 9.88),
 }
 
 
 # blind: the log, the DBC and the mapping only (ecu.identify, then the learning), measured
 MEASURED_BLIND = {
-    "simA05_case05_f16p80_1start_clean": (0.19, 0.26, 1.62, 0.00, 3.80, 3.56),
-    "simB05_case05_f18p90_1start_clean": (0.16, 0.29, 0.89, 0.01, 4.42, 1.92),
+    "simA05_case05_f16p80_1start_clean": (0.19, 0.26, 1.66, 0.00, 3.76, 3.60),
+    "simB05_case05_f18p90_1start_clean": (0.16, 0.27, 0.66, 0.01, 4.67, 1.64),
 }
 CASES = ([(n, "informed") for n in sorted(MEASURED)] + [(n, "no-timing") for n in sorted(MEASURED_NO_TIMING)]
          + [(n, "blind") for n in sorted(MEASURED_BLIND)])
