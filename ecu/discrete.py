@@ -71,6 +71,8 @@ def discretise(a, b, g, qc, h: float, method: str):
 
 _DISCRETE: dict = {}          # discretised(): (A, B, G, Qc, h, method) bytes → (Φ, Γ, Q, Φᵀ)
 _STEP_FORMS: dict = {}        # step_form(): (id of a _DISCRETE entry, ts) → its step form
+_PATH_FORMS: dict = {}        # path_form(): (ids of _DISCRETE entries, scale) → its composition
+_TRANSITIONS: dict = {}       # transition(): id of a _DISCRETE entry → its [[Φ, Γ], [0, I]]
 _DISCRETE_MAX = 512
 
 
@@ -85,6 +87,8 @@ def discretised(a, b, g, qc, h: float, method: str):
         if len(_DISCRETE) >= _DISCRETE_MAX:
             _DISCRETE.clear()
             _STEP_FORMS.clear()                 # (keyed by the ids of the entries just dropped)
+            _PATH_FORMS.clear()
+            _TRANSITIONS.clear()
         phi, gam, q = discretise(a, b, g, qc, h, method)
         mats = (phi, gam, q, phi.T)
         for x in mats:
@@ -111,3 +115,41 @@ def step_form(mats, ts: float):
             x.setflags(write=False)
         form = _STEP_FORMS[key] = (m, phi4, qd, phi4.T, mats)
     return form[:4]
+
+
+def path_form(path: list, scale: float | None):
+    """A path of sub-steps (discretised()'s (Φ, Γ, Q, Φᵀ) of each, in order) as one step of the
+    covariance: Φ = Φ_n⋯Φ_1 and Q = Σ_k (Φ_n⋯Φ_{k+1}) Q_k (Φ_n⋯Φ_{k+1})ᵀ (the recursion p ← Φ_k p Φ_kᵀ
+    + Q_k, composed), so that p = Φ₄·P·Φ₄ᵀ + Q with Φ₄ = Φ[:, :4] (p starts as blockdiag(P, 0));
+    scale (s): the mean-speed scaling D = diag(1, 1, 1, 1, 1/scale, 1/scale) folded in as D·Φ₄ and
+    D·Q·D (None: none).  (Φ₄, Q, Φ₄ᵀ), read-only, shared like the entries."""
+    key = (tuple(id(mats) for mats in path), scale)
+    form = _PATH_FORMS.get(key)
+    if form is None or any(a is not b for a, b in zip(form[3], path)):   # (the entries' ids are their own)
+        phi, q = np.eye(6), np.zeros((6, 6))
+        for phi_k, _, q_k, phi_k_t in path:
+            phi = phi_k.dot(phi)
+            q = phi_k.dot(q).dot(phi_k_t) + q_k
+        if scale is not None:
+            d = np.ones(6)
+            d[4:] = 1.0 / scale
+            phi, q = phi * d[:, None], q * np.outer(d, d)
+        phi4 = np.ascontiguousarray(phi[:, :4])
+        for x in (phi4, q):
+            x.setflags(write=False)
+        form = _PATH_FORMS[key] = (phi4, q, phi4.T, tuple(path))
+    return form[:3]
+
+
+def transition(mats):
+    """discretised()'s (Φ, Γ, Q, Φᵀ) as one map of [s; T_ISG; 1]: [[Φ, Γ], [0, I]] (8×8), so that a
+    sub-step of the mean is one product.  Read-only, shared like `mats`."""
+    form = _TRANSITIONS.get(id(mats))
+    if form is None or form[1] is not mats:
+        phi, gam = mats[0], mats[1]
+        n, m = phi.shape[0], gam.shape[1]
+        a = np.eye(n + m)
+        a[:n, :n], a[:n, n:] = phi, gam
+        a.setflags(write=False)
+        form = _TRANSITIONS[id(mats)] = (a, mats)
+    return form[0]

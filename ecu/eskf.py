@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .discrete import discretised, segment_damping, segment_model, step_form
+from .discrete import discretised, path_form, segment_damping, segment_model, step_form, transition
 from .model import DrivetrainModel
 
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
@@ -134,6 +134,8 @@ class Eskf:
         self._steps_by_ts: dict = {}   # ts → per segment, _step_matrices(seg, ts) (None until used)
         self._subs_by_h: dict = {}     # h → per segment, _matrices(seg, h) (None until used)
         self._spans: dict = {}         # ts → (ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals
+        self._last_ts = None           # the last step's interval, and its _steps_by_ts list and spans
+        self._last_steps = self._last_spans = None
 
     @property
     def x(self) -> np.ndarray:
@@ -199,27 +201,36 @@ class Eskf:
         """One whole step's Φ, Γ, Q in the form the step uses (ecu.discrete.step_form)."""
         return step_form(self._matrices(seg, ts), ts)
 
-    def _predict(self, ts: float, u: np.ndarray, n_sub: int):
-        s = np.zeros(6)
-        s[:4] = self.x
-        p = np.zeros((6, 6))
-        p[:4, :4] = self.P
+    def _predict(self, ts: float, isg_torque: float, n_sub: int, scale: float | None = None):
+        """The prediction (s, p) over ts in n_sub sub-steps, each on the segment of the twist at
+        its start (s = [x; ξ], p its 6×6 covariance).  The mean by the sub-steps (one product
+        each: ecu.discrete.transition); the covariance in one product from the composition of
+        the path of segments they took (ecu.discrete.path_form).
+        scale: the interval (s) over which the integrals ξ become mean speeds (ξ/scale), or None."""
+        z = np.zeros(8)                    # [x; ξ; T_ISG; 1], ξ from 0
+        z[:4] = self.x
+        z[6], z[7] = isg_torque, 1.0
         h = ts / n_sub
         by_segment = self._per_segment(self._subs_by_h, h)
+        path = []
         for _ in range(n_sub):
-            seg = self.segment(s.item(2))
+            seg = self.segment(z.item(2))
             mats = by_segment[seg]
             if mats is None:
                 mats = by_segment[seg] = self._matrices(seg, h)
-            phi, gam, q, phi_t = mats
-            s = phi.dot(s) + gam.dot(u)
-            p = phi.dot(p).dot(phi_t) + q
+            path.append(mats)
+            z = transition(mats).dot(z)
+        phi4, q, phi4_t = path_form(path, scale)
+        p = phi4.dot(self.P).dot(phi4_t)
+        p += q
+        s = z[:6]
+        if scale is not None:
+            s[4:] /= scale
         return s, p
 
     def predict(self, ts: float, isg_torque: float) -> None:
         """Advance over ts without a measurement (a lost sample): x and P only."""
-        u = np.array((isg_torque, 1.0))
-        s, p = self._predict(ts, u, SUBSTEPS)
+        s, p = self._predict(ts, isg_torque, SUBSTEPS)
         self.x = s[:4]
         self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
 
@@ -231,9 +242,12 @@ class Eskf:
         p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
         (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
         v = self._v
-        segment = self.segment
-        seg0 = segment(v.item(2))
-        by_segment = self._per_segment(self._steps_by_ts, ts)
+        bounds = self._bounds if self._bounds_sorted else None
+        seg0 = bisect_right(bounds, v.item(2)) if bounds is not None else self.segment(v.item(2))
+        if ts != self._last_ts:                 # (the input cycle: one lookup per change, not per step)
+            self._last_ts, self._last_steps = ts, self._per_segment(self._steps_by_ts, ts)
+            self._last_spans = self._spans_of(ts)
+        by_segment = self._last_steps
         mats = by_segment[seg0]
         if mats is None:
             mats = by_segment[seg0] = self._step_matrices(seg0, ts)
@@ -241,11 +255,9 @@ class Eskf:
         v[4] = isg_torque
         s = m.dot(v)
         jac, jac_t, big, jac_h, jac_r, big_p, big_ph, s_inv = self._buffers
-        if segment(s.item(2)) != seg0:
-            s, p = self._predict(ts, np.array((isg_torque, 1.0)), SUBSTEPS)
-            s[4:] /= ts                               # interval integrals → mean speeds
-            p[4:, :] /= ts
-            p[:, 4:] /= ts
+        theta = s.item(2)
+        if (bisect_right(bounds, theta) if bounds is not None else self.segment(theta)) != seg0:
+            s, p = self._predict(ts, isg_torque, SUBSTEPS, scale=ts)
         else:
             p = phi4.dot(self.P).dot(phi4_t)
             p += q
@@ -300,7 +312,7 @@ class Eskf:
             self.P = 0.5 * (p[:4, :4] + p[:4, :4].T)
         seg = self._limit_twist()
         if isfinite(isg_speed) and isfinite(isg_torque):
-            self._check_lash(ts, isg_torque, isg_speed, seg)
+            self._check_lash(ts, isg_torque, isg_speed, seg, self._last_spans)
         else:
             self._isg_history = []
 
@@ -311,24 +323,30 @@ class Eskf:
         w_ice, w_isg = self.x_post[4:6].tolist()
         return w_ice, w_isg
 
-    def _check_lash(self, ts: float, isg_torque: float, isg_speed: float, seg: int) -> None:
+    def _spans_of(self, ts: float) -> tuple[int, int]:
+        """(ANCHOR_SPAN_S, UNLOAD_SPAN_S) in intervals of ts (s)."""
+        spans = self._spans.get(ts)
+        if spans is None:
+            spans = self._spans[ts] = (max(1, round(ANCHOR_SPAN_S / ts)), max(2, round(UNLOAD_SPAN_S / ts)))
+        return spans
+
+    def _check_lash(self, ts: float, isg_torque: float, isg_speed: float, seg: int, spans=None) -> None:
         """Where the teeth are in the lash, from the ISG side.  Inside the backlash gap the chain
         torque does not depend on θ, so no innovation can move θ̂ (zero Jacobian): a wrong flank
         at crank start would persist.  When θ̂ is in the gap but the ISG side clearly carries
         torque, T = i·(J_ISG·ω̇_ISG − T_ISG) from the mean speeds ANCHOR_SPAN_S apart (and the
         mean torque between), θ̂ is re-anchored on the characteristic at that torque.  Outside
-        the gap, the converse check (_unload).  seg: θ̂'s segment."""
-        spans = self._spans.get(ts)
-        if spans is None:
-            spans = self._spans[ts] = (max(1, round(ANCHOR_SPAN_S / ts)), max(2, round(UNLOAD_SPAN_S / ts)))
-        span, long_span = spans
+        the gap, the converse check (_unload).  seg: θ̂'s segment; spans: _spans_of(ts)."""
+        span, long_span = spans or self._spans_of(ts)
         history = self._isg_history
         history.append((isg_speed, isg_torque))
         if len(history) > long_span + 1:
             del history[0]
         if self._chain[seg][0] != 0.0:
             if len(history) == long_span + 1:
-                self._unload(*self._implied_over(long_span, ts))
+                implied, mean_u = self._implied_over(long_span, ts)
+                if abs(implied) < self.tuning.unloaded_nm:      # (_unload's first test, before the call)
+                    self._unload(implied, mean_u)
             return
         if len(history) < span + 1:
             return
