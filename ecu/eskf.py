@@ -116,6 +116,7 @@ class Eskf:
         # I's columns where H reads, from which the step subtracts K₄: zeros for mean speeds (H reads
         # the speed states 4, 5, outside the kept block), I's own columns for point speeds (0, 1)
         self._jac_h_identity = np.eye(4, 8)[:, self._hsl].copy()
+        self._h_in_block = bool(self._jac_h_identity.any())
         self._qc = np.diag([tuning.q_torque, tuning.q_torque_isg, tuning.q_disturbance, tuning.q_twist])
         self.set_model(model)
         self.reset()
@@ -270,17 +271,24 @@ class Eskf:
             y0, y1 = engine_speed - s.item(ia), isg_speed - s.item(ib)
             a, b, d = p.item(ia, ia) + r, p.item(ia, ib), p.item(ib, ib) + r
             det = a * d - b * b
-            s_inv[0, 0], s_inv[0, 1], s_inv[1, 0], s_inv[1, 1] = d / det, -b / det, -b / det, a / det   # S⁻¹ (2×2)
+            # −S⁻¹ (2×2), so that the product below is −K (the signs are exact; see the Joseph form)
+            s_inv[0, 0], s_inv[0, 1], s_inv[1, 0], s_inv[1, 1] = -d / det, b / det, b / det, -a / det
             big_p[...] = p
-            k = big_ph.dot(s_inv)                       # K = P Hᵀ S⁻¹
+            minus_k = big_ph.dot(s_inv)                 # −K = −P Hᵀ S⁻¹
             self.y = np.array((y0, y1))
             self.nis = float((y0 * (d * y0 - b * y1) + y1 * (a * y1 - b * y0)) / det)
-            s = s + k.dot(self.y)                       # (a new array: x_prior stays the prior)
+            s = s - minus_k.dot(self.y)                 # x + K y (a new array: x_prior stays the prior)
             # Joseph form, (I − K H) P (I − K H)ᵀ + K R Kᵀ, of the 4×4 block that is kept, as one
-            # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | K] (H reads the two states of _hsl)
-            k4 = k[:4]
-            np.subtract(self._jac_h_identity, k4, out=jac_h)
-            jac_r[...] = k4
+            # product J·blockdiag(P, R)·Jᵀ with J = [I − K H | −K]: the sign of J's R columns does not
+            # change the product (blockdiag(P, R) does not couple them to the rest), and with it
+            # both parts of J are copies of −K (H reads the two states of _hsl; the identity's
+            # columns there are 0 for mean speeds, and np.add is 1 µs against 0.2 for a copy)
+            minus_k4 = minus_k[:4]
+            if self._h_in_block:
+                np.add(self._jac_h_identity, minus_k4, out=jac_h)
+            else:
+                jac_h[...] = minus_k4
+            jac_r[...] = minus_k4
             p4 = jac.dot(big).dot(jac_t)
             self.x_post = s
             v[:4] = s[:4]

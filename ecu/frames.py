@@ -262,7 +262,11 @@ class InputDecoder:
             self._reject("range")
             return False
         if step is not None:
-            stream.conflict.note(False)
+            conflict = stream.conflict
+            if conflict.n or conflict.active:
+                conflict.note(False)
+            else:
+                conflict.flags.append(False)        # (ConflictMonitor.note's clean-window case, without the call)
         stream.last_data = data
         return self._commit(stream, t, values, step, now)
 
@@ -410,6 +414,13 @@ class InputDecoder:
         """Input messages flooded now (InputFlood)."""
         return [s.name for s in self.streams.values() if s.rate.flooded]
 
+    def alarmed(self) -> bool:
+        """Whether any input has a conflict or a flood now (`conflicts` or `floods` not empty)."""
+        for s in self.streams.values():
+            if s.conflict.active or s.rate.flooded:
+                return True
+        return False
+
     def _measure_cycle(self) -> None:
         got = [sorted(s.intervals or []) for s in (self._engine, self._isg)]
         if min(len(g) for g in got) < CYCLE_INTERVALS:
@@ -502,12 +513,13 @@ class InputDecoder:
             prev = self._last_sample_seq
             dt = self.cycle_s * (s_i - prev if prev is not None and s_i > prev else 1)
             self._last_sample_seq = s_i
-            out.append(Sample(t=max(t_i, t_e), dt=dt,
-                              engine_speed=v_e["EngineSpeed"] * RAD_S_PER_RPM if v_e else math.nan,
-                              isg_speed=v_i["IsgSpeed"] * RAD_S_PER_RPM if v_i else math.nan,
-                              isg_torque=float(v_i["IsgTorque"]) if v_i else math.nan,
-                              fuel_injection=bool(v_e["FuelInjection"]) if v_e else None, seq=s_i,
-                              resync=self._resync, cycle=self.cycle_s))
+            # (t, dt, engine_speed, isg_speed, isg_torque, fuel_injection, seq, resync, cycle); t is
+            # the later of the pair's timestamps
+            out.append(Sample(t_e if t_e > t_i else t_i, dt,
+                              v_e["EngineSpeed"] * RAD_S_PER_RPM if v_e else math.nan,
+                              v_i["IsgSpeed"] * RAD_S_PER_RPM if v_i else math.nan,
+                              float(v_i["IsgTorque"]) if v_i else math.nan,
+                              bool(v_e["FuelInjection"]) if v_e else None, s_i, self._resync, self.cycle_s))
             self._resync = False
         return out
 

@@ -196,7 +196,7 @@ class EcuPipeline:
         prev = self._history[-1] if self._history else None
         isg_torque = sample.isg_torque if has_isg else (prev[4] if prev is not None else 0.0)
         fuel = sample.fuel_injection if has_engine else self._fuel
-        n = max(1, round(sample.dt / cycle))
+        n = 1 if sample.dt == cycle else max(1, round(sample.dt / cycle))
         if n > 1:   # lost samples: predict across them, then a normal step over the last cycle
             self.eskf.predict((n - 1) * cycle, isg_torque)
             if prev is not None:    # interpolated rows keep the window uniformly sampled

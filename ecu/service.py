@@ -325,7 +325,10 @@ class EcuService:
                 self._feed(decoder.pop_samples())   # the pending frames stay few and none is lost
         self._feed(decoder.pop_samples())
         self._watch_inputs()
-        late = set(decoder.timed_out(now))
+        late = decoder.timed_out(now)
+        if not (late or self.timed_out):
+            return                              # (the usual tick: no input late, none before)
+        late = set(late)
         for name in sorted(late - self.timed_out):
             silent = now - decoder.last_rx[name]
             self.emit({"event": "fault", "fault": f"{name} timeout", "t": self.pipeline.last_t,
@@ -348,9 +351,9 @@ class EcuService:
     def _watch_inputs(self) -> None:
         """Two senders on an input ID or a flood (ecu.input_guard): a fault line when it begins,
         `fault_cleared` when it ends; a start during it is not learned (EcuPipeline.taint)."""
-        conflicts, floods = self.decoder.conflicts, self.decoder.floods
-        if not (conflicts or floods or self.distrusted):
+        if not (self.distrusted or self.decoder.alarmed()):
             return                              # (the usual tick: nothing now, nothing before)
+        conflicts, floods = self.decoder.conflicts, self.decoder.floods
         now = {f"{name} input conflict": "two senders on one ID (interleaved alive counters)"
                for name in conflicts}
         now.update({f"{name} input flood": "frames above 3x the input's rate, shed before decoding"

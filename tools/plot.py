@@ -19,22 +19,32 @@ RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
 
 
 class Recorder(EcuPipeline):
-    """EcuPipeline that also keeps what the inputs did (for tools.analyze's "why no start")."""
+    """EcuPipeline that also keeps what the inputs did (for tools.analyze's "why no start"):
+    samples, armed (the detector ever left "unarmed"), rpm ([min, max] engine speed), torque
+    (max |T_ISG|, N·m)."""
 
     def __post_init__(self):
         super().__post_init__()
-        self.samples, self.armed, self.rpm, self.torque = 0, False, [math.inf, -math.inf], 0.0
+        self.samples, self.armed, self.torque = 0, False, 0.0
+        self._speed_range = [math.inf, -math.inf]       # rad/s (NaN, a lost speed, never enters)
+
+    @property
+    def rpm(self) -> list[float]:
+        return [w * 60 / (2 * math.pi) for w in self._speed_range]
 
     def feed(self, sample):
         events = super().feed(sample)
-        rpm = sample.engine_speed * 60 / (2 * math.pi)
         self.samples += 1
-        if rpm < self.rpm[0]:
-            self.rpm[0] = rpm
-        if rpm > self.rpm[1]:
-            self.rpm[1] = rpm
-        self.torque = max(self.torque, abs(sample.isg_torque))
-        self.armed |= self.detector.phase != "unarmed"
+        w, span = sample.engine_speed, self._speed_range
+        if w < span[0]:
+            span[0] = w
+        if w > span[1]:
+            span[1] = w
+        torque = abs(sample.isg_torque)
+        if torque > self.torque:
+            self.torque = torque
+        if not self.armed and self.detector.phase != "unarmed":
+            self.armed = True
         return events
 
 
