@@ -140,6 +140,28 @@ def test_a_rerun_analyses_nothing_and_a_changed_file_again(fleet, tmp_path, exec
     assert run_fleet([dataclasses.replace(entries[0], options=other)], cache, executor=executor).analysed == 1
 
 
+def test_a_rerun_with_nothing_new_leaves_the_table_as_written(fleet, tmp_path, capsys):
+    """The table is rewritten only when its rows would change (a log, a vehicle, the code) or
+    when the file is not the one written (removed, edited)."""
+    from tools.fleet.__main__ import main
+    root, out, cache = tmp_path / "fleet", tmp_path / "t.parquet", tmp_path / "c.sqlite"
+    shutil.copytree(fleet, root)
+    argv = [str(root), "--out", str(out), "--cache", str(cache), "--workers", "1"]
+    assert main(argv) == 0
+    written = out.stat()
+    assert main(argv) == 0
+    assert out.stat().st_mtime_ns == written.st_mtime_ns and out.stat().st_ino == written.st_ino
+    assert capsys.readouterr().err.strip().splitlines()[-1].endswith(f"-> {out} (up to date)")
+    out.write_bytes(out.read_bytes()[:-1])                      # not the table written: written again
+    assert main(argv) == 0 and "(up to date)" not in capsys.readouterr().err
+    full = read_table(out)
+    shutil.move(root / "veh_b" / "day1.log", root / "veh_c.log")   # another vehicle and source
+    assert main(argv) == 0 and "(up to date)" not in capsys.readouterr().err
+    moved = read_table(out)
+    assert sorted(r["source"] for r in moved) != sorted(r["source"] for r in full) and len(moved) == len(full)
+    assert main(argv) == 0 and capsys.readouterr().err.strip().endswith("(up to date)")
+
+
 OEM_MAP = ("engine_speed=EMS_Engine.EMS_EngSpd;motor_speed=MCU_Status.MCU_Spd;"
            "motor_torque=MCU_Status.MCU_TrqAct;fuel_injection=EMS_Engine.EMS_FuelInj")
 

@@ -111,18 +111,26 @@ def run(args) -> int:
     progress = not args.quiet and sys.stderr.isatty()
     fleet = run_fleet(entries, cache_path, "dask" if args.dask else "pool", args.workers,
                       args.dask or "local", progress=progress, check=options)
-    from tools.fleet.table import write_table
-    try:
-        written = write_table(fleet.rows, out)
-    except OSError as exc:
-        raise UsageError(f"--out {args.out}: cannot write: {exc.strerror or exc}") from None
+    from tools.fleet.cache import record_table, table_up_to_date
+    # nothing new (the same results, vehicles and sources): the table already written stays
+    written = table_up_to_date(cache_path, out, fleet.rows_digest) if cache_path and fleet.rows_digest else None
+    up_to_date = written is not None
+    if not up_to_date:
+        from tools.fleet.table import write_table
+        try:
+            written = write_table(fleet.rows, out)
+        except OSError as exc:
+            raise UsageError(f"--out {args.out}: cannot write: {exc.strerror or exc}") from None
+        if cache_path and fleet.rows_digest:
+            record_table(cache_path, out, written, fleet.rows_digest)
     if write_report is not None:
         write_report(fleet.rows, Path(args.report))
     if not args.quiet:
         rss = max(fleet.worker_peak_rss_mb.values(), default=None)
         print(f"fleet: {fleet.logs} logs of {fleet.vehicles} vehicles ({fleet.analysed} analysed, {fleet.cached} "
               f"from the cache), {fleet.starts} starts, {fleet.aborted} aborted, {fleet.errors} logs without a "
-              f"start; {fleet.wall_s:.1f} s" + (f", worker peak RSS {rss} MB" if rss else "") + f" -> {written}",
+              f"start; {fleet.wall_s:.1f} s" + (f", worker peak RSS {rss} MB" if rss else "") + f" -> {written}"
+              + (" (up to date)" if up_to_date else ""),
               file=sys.stderr)
         if fleet.version_mismatch:
             print(f"warning: {fleet.version_mismatch} results came from workers running other code "

@@ -6,8 +6,10 @@ file, option or analysis code is.  Hashing a file is the only per-file cost of a
 file whose (size, mtime_ns, inode) are those recorded at its last hashing keeps its recorded
 content hash without being read.
 
-Tables: ``files(path, size, mtime_ns, inode, sha256)`` (the stat pre-check) and
-``results(key, result)`` (the task's result as JSON).  Written by the run's main process
+Tables: ``files(path, size, mtime_ns, inode, sha256)`` (the stat pre-check),
+``results(key, result)`` (the task's result as JSON) and ``tables(out, written, digest, size,
+mtime_ns)``: the table last written for an --out, from which rows (`FleetRun.rows_digest`), so
+that a re-run with nothing changed leaves a table that is still that file as it is.  Written by the run's main process
 only; a commit every COMMIT_EVERY results, so that an interrupted run keeps what it did.
 """
 from __future__ import annotations
@@ -26,6 +28,8 @@ _SCHEMA = """
 CREATE TABLE IF NOT EXISTS files (path TEXT PRIMARY KEY, size INTEGER, mtime_ns INTEGER, inode INTEGER,
                                   sha256 TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS results (key TEXT PRIMARY KEY, result TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS tables (out TEXT PRIMARY KEY, written TEXT NOT NULL, digest TEXT NOT NULL,
+                                   size INTEGER, mtime_ns INTEGER);
 """
 
 
@@ -103,3 +107,43 @@ class ResultCache:
     def close(self) -> None:
         self.commit()
         self.db.close()
+
+
+def _connect(path):
+    db = sqlite3.connect(str(path), timeout=30.0)
+    db.executescript(_SCHEMA)
+    return db
+
+
+def table_up_to_date(cache_path, out, digest: str) -> Path | None:
+    """The table written for ``out`` from the rows of ``digest`` (a .csv where pyarrow was
+    missing), where that file is still as it was written (size, mtime); else None."""
+    try:
+        db = _connect(cache_path)
+        try:
+            row = db.execute("SELECT written, digest, size, mtime_ns FROM tables WHERE out = ?",
+                             (str(Path(out).resolve()),)).fetchone()
+        finally:
+            db.close()
+        if row is None or row[1] != digest:
+            return None
+        st = os.stat(row[0])
+    except (sqlite3.Error, OSError):
+        return None
+    return Path(row[0]) if (st.st_size, st.st_mtime_ns) == (row[2], row[3]) else None
+
+
+def record_table(cache_path, out, written, digest: str) -> None:
+    """Note that ``written`` (the table for ``out``) holds the rows of ``digest``."""
+    try:
+        st = os.stat(written)
+        db = _connect(cache_path)
+        try:
+            with db:
+                db.execute("INSERT OR REPLACE INTO tables VALUES (?, ?, ?, ?, ?)",
+                           (str(Path(out).resolve()), str(Path(written).resolve()), digest, st.st_size,
+                            st.st_mtime_ns))
+        finally:
+            db.close()
+    except (sqlite3.Error, OSError):
+        pass                                # (not recorded: the next run writes the table again)

@@ -69,8 +69,9 @@ def _is_log(path: Path, suffixes: tuple) -> bool:
     return path.name.lower().endswith(suffixes)
 
 
-def _walk(folder: Path, skip: set) -> list[Path]:
-    """Every log file under folder (sorted, hidden names and the skip paths left out)."""
+def _walk(folder: Path, skip: set) -> list[tuple[Path, Path]]:
+    """(path, resolved path) of every log file under folder (sorted, hidden names and the skip
+    paths left out)."""
     from tools.logio.readers import supported_suffixes
     suffixes = tuple(supported_suffixes())
     found = []
@@ -78,8 +79,10 @@ def _walk(folder: Path, skip: set) -> list[Path]:
         dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         for name in filenames:
             p = Path(dirpath, name)
-            if not name.startswith(".") and _is_log(p, suffixes) and p.resolve() not in skip and p.is_file():
-                found.append(p)
+            if not name.startswith(".") and _is_log(p, suffixes):
+                real = p.resolve()
+                if real not in skip and p.is_file():
+                    found.append((p, real))
     return sorted(found)
 
 
@@ -99,10 +102,11 @@ def discover(root, options: AnalysisOptions, skip=()) -> list[LogEntry]:
         raise UsageError(f"{root}: not a directory")
     skip = {Path(s).resolve() for s in skip}
     out = []
-    for p in _walk(root, skip):
+    root_name = root.resolve().name
+    for p, real in _walk(root, skip):
         rel = p.relative_to(root)
-        vehicle = rel.parts[0] if len(rel.parts) > 1 else root.resolve().name
-        out.append(LogEntry(p.resolve(), rel.as_posix(), vehicle, options))
+        vehicle = rel.parts[0] if len(rel.parts) > 1 else root_name
+        out.append(LogEntry(real, rel.as_posix(), vehicle, options))
     return out
 
 
@@ -160,11 +164,10 @@ def read_manifest(path, options: AnalysisOptions, skip=()) -> list[LogEntry]:
             if not params.is_file():
                 raise UsageError(f"{where}: params {row['params']}: no such file")
             opts = dataclasses.replace(opts, params=str(params.resolve()))
-        files = _walk(target, skip) if target.is_dir() else [target]
+        files = _walk(target, skip) if target.is_dir() else [(target, target.resolve())]
         if target.is_dir() and not files:
             raise UsageError(f"{where}: {row['path']}: the folder holds no log")
-        for p in files:
-            real = p.resolve()
+        for p, real in files:
             if real in seen:
                 raise UsageError(f"{where}: {_source(p, base)} is listed already (line {seen[real]})")
             seen[real] = line

@@ -10,8 +10,12 @@ table.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import sys
 import time
+from pathlib import Path
+
+from tools.fleet import table as table_module
 
 from tools.fleet.cache import ResultCache, options_fingerprint
 from tools.fleet.table import rows_of, sort_rows
@@ -34,6 +38,8 @@ class FleetRun:
     parent_cpu_s: float = 0.0    # this process's CPU time (hashing, cache, rows; a LocalCluster's scheduler)
     worker_peak_rss_mb: dict = dataclasses.field(default_factory=dict)   # {pid: MB}
     version_mismatch: int = 0    # results from workers running other code (not cached)
+    rows_digest: str | None = None   # what the rows are made of (cache keys, vehicles, sources, the
+    # table code), where every result is one the cache keeps; None otherwise (see tools.fleet.cache)
 
     @property
     def vehicles(self) -> int:
@@ -106,6 +112,13 @@ def run_fleet(entries, cache_path=None, engine: str = "pool", workers: int | Non
         finally:
             bar.close()
             cache.commit()
+        cacheable = not unreadable and all(results[k].get("cacheable", True) for k in task_keys) \
+            and run.version_mismatch == 0
+        if cacheable:
+            h = hashlib.sha256(version.encode() + b"\0" + Path(table_module.__file__).read_bytes())
+            for e, k in zip(entries, keys):
+                h.update(f"\0{k}\t{e.vehicle}\t{e.source}".encode())
+            run.rows_digest = h.hexdigest()
         rows = []
         for e, k in zip(entries, keys):
             r = results[k]
