@@ -16,6 +16,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 
 SPIN_S = 0.001       # = ecu.realtime.SPIN_S (not imported here: numpy must not load before the env above)
+PREWARM_S = 0.0015   # = ecu.service.PREWARM_S (likewise)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spin-ms", type=float, default=1000 * SPIN_S, metavar="MS",
                    help=f"the cyclic frames' send point: sleep until MS before it, spin the rest "
                         f"(default {1000 * SPIN_S:g}; 0: sleep only)")
+    p.add_argument("--prewarm-ms", type=float, default=1000 * PREWARM_S, metavar="MS",
+                   help=f"wake MS before each tick and run its work once on scratch copies, so that the "
+                        f"tick finds it in the CPU's caches (default {1000 * PREWARM_S:g}; 0: off)")
     p.add_argument("--gc", choices=("quiet", "auto"), default="quiet",
                    help="quiet (default): Python's garbage collector runs only right after the cyclic "
                         "sends; auto: whenever the interpreter decides")
@@ -103,6 +107,8 @@ def run(args) -> int:
         raise ValueError("--sched-fifo must be between 1 and 99")
     if not 0.0 <= args.spin_ms <= args.tick_ms / 2:
         raise ValueError("--spin-ms must be between 0 and half of --tick-ms")
+    if not 0.0 <= args.prewarm_ms <= args.tick_ms / 2:
+        raise ValueError("--prewarm-ms must be between 0 and half of --tick-ms")
     cpus = None
     if args.cpus is not None:
         try:
@@ -183,8 +189,8 @@ def run(args) -> int:
                       "model": model.as_dict(), "from_store": from_store,
                       "timing": {"sched_fifo": args.sched_fifo if args.sched_fifo is not None and not any(
                           w.startswith("SCHED_FIFO") for w in warnings) else None,
-                          "spin_ms": args.spin_ms, "gc": args.gc}})
-        service.run(spin_s=args.spin_ms / 1000.0, quiet_gc=args.gc == "quiet")
+                          "spin_ms": args.spin_ms, "prewarm_ms": args.prewarm_ms, "gc": args.gc}})
+        service.run(spin_s=args.spin_ms / 1000.0, quiet_gc=args.gc == "quiet", prewarm_s=args.prewarm_ms / 1000.0)
     finally:
         bus.shutdown()
         if store is not None:

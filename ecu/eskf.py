@@ -42,6 +42,7 @@ idle, clean: q_T,ISG = 100 1.60/3.67/4.07 and 1.60/4.94/3.35 N·m; 50 1.84/3.11/
 """
 from __future__ import annotations
 
+import copy
 import math
 from bisect import bisect_right
 from dataclasses import dataclass
@@ -323,6 +324,13 @@ class Eskf:
             self._check_lash(ts, isg_torque, isg_speed, seg, self._last_spans)
         else:
             self._isg_history = []
+
+    def dry_step(self, ts: float, isg_torque: float, engine_speed: float, isg_speed: float) -> None:
+        """`step` on a scratch copy of the filter: this filter's estimate and counters are left as
+        they are; the matrices it would use are the same objects (and filled where missing)."""
+        scratch = copy.copy(self)
+        scratch._v, scratch.P, scratch._isg_history = self._v.copy(), self.P.copy(), list(self._isg_history)
+        scratch.step(ts, isg_torque, engine_speed, isg_speed)
 
     @property
     def mean_speeds(self) -> tuple[float, float]:

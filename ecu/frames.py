@@ -414,6 +414,14 @@ class InputDecoder:
         """Input messages flooded now (InputFlood)."""
         return [s.name for s in self.streams.values() if s.rate.flooded]
 
+    def prewarm(self) -> None:
+        """The CRC check and the decoding of each input's last accepted payload once more, changing
+        nothing (see EcuPipeline.prewarm)."""
+        for stream in self.streams.values():
+            data = stream.last_data
+            if data and stream.crc_ok(data) and stream.read is not None:
+                stream.read(data)
+
     def alarmed(self) -> bool:
         """Whether any input has a conflict or a flood now (`conflicts` or `floods` not empty)."""
         for s in self.streams.values():

@@ -252,6 +252,16 @@ class EcuPipeline:
             self.state = EcuState.WAITING_FOR_START
         return events
 
+    def prewarm(self) -> None:
+        """The per-sample work once more on scratch copies (the ESKF's step with the last sample's
+        inputs, its torques), changing nothing: run shortly before a tick so that the tick finds
+        what it touches in the CPU's caches (EcuService.run's prewarm_s)."""
+        if not (self._initialised and self._history):
+            return
+        row = self._history[-1]
+        self.eskf.dry_step(row[1], row[4], row[2], row[3])
+        self.eskf.torques()
+
     def abort(self, t: float, reason: str):
         """Input timeout or other outside reason; returns a StartAborted or None."""
         change = self.detector.abort(reason)

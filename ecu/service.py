@@ -72,6 +72,14 @@ class ClampingEncoder(ProtectedEncoder):
 
 
 _WARMED_ANALYSES: set = set()     # EcuService._warm_analysis: (cycle s, settings) done
+# run()'s prewarm (EcuService._prewarm): this long before each tick, unless woken later than
+# PREWARM_MIN_S before it (a prewarm then would delay the tick).  tools.bench --only live, 3 × 15 s
+# each, plant + ECU under SCHED_FIFO: tick wall p50 / p99 at 10 ms input 0.68 / 1.15 ms without,
+# 0.39 / 0.79 with it (1.5 ms); at 1 ms input p99 2.35 → 2.16 ms (the rest of a live tick beyond
+# the in-process one: the udp_multicast bus's per-frame recv and send).  0.8 ms and a spin to
+# the tick instead of the sleep: 0.78 / 2.16 ms, no better.
+PREWARM_S = 0.0015
+PREWARM_MIN_S = 0.0005
 
 
 class EcuService:
@@ -109,6 +117,9 @@ class EcuService:
         self.stop_requested = False
         self.tick_cost_s: list[float] = []
         self.tick_cpu_s: list[float] = []       # CPU time of each tick (this thread)
+        self.prewarm_s = 0.0                     # run(): the tick's prewarm this long before it (0: none)
+        self.prewarm_cpu_s: list[float] = []    # CPU time of each prewarm (this thread)
+        self.prewarms_skipped = 0               # woken too late for one: the tick came first
         self.overruns_starved = 0                # overruns whose tick needed less CPU than a period
         # run() sets this to the clock of the bus's receive timestamps (time.time for python-can's
         # live interfaces): a frame then counts as received when it arrived, not when the tick
@@ -143,6 +154,22 @@ class EcuService:
         x = np.sin(2 * np.pi * 14.5 * t)
         analyse(Window(self.pipeline.cycle_s, t, 50 + t, 100 + t, x, 100 * x, t > 0.8, np.zeros(n, bool)),
                 self.pipeline.model, self.pipeline.analysis_config)
+
+    def _prewarm(self) -> None:
+        """The tick's work once more on scratch copies, changing nothing, shortly before the tick
+        (run()'s prewarm_s): the last inputs decoded, an ESKF step, the cyclic frames encoded
+        (not sent; the encoders' alive counters and clamp counts put back), so that the tick
+        finds its code and data in the CPU's caches.  After the live period's sleep a tick costs
+        ~5x its back-to-back CPU (tools.bench's ecu row): the sleep evicts them (a spin before the
+        tick does not help; touching them does)."""
+        self.decoder.prewarm()
+        self.pipeline.prewarm()
+        saved = [(enc, enc.counter, enc.clamped) for enc in self.enc.values()]
+        errors = self.send_errors
+        self._cyclic_frames()
+        for enc, counter, clamped in saved:
+            enc.counter, enc.clamped = counter, clamped
+        self.send_errors = errors
 
     # ---- output ------------------------------------------------------------------------
     def _encode(self, name: str, signals: dict) -> can.Message | None:
@@ -369,10 +396,13 @@ class EcuService:
                                 "(a second sender with valid CRCs?), nothing learned from it")
 
     def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
-            cpu_clock=time.thread_time, spin_s: float = SPIN_S, quiet_gc: bool = True) -> int:
+            cpu_clock=time.thread_time, spin_s: float = SPIN_S, quiet_gc: bool = True,
+            prewarm_s: float = PREWARM_S) -> int:
         """The tick loop until stopped; `spin_s`: the send point's wait spins its last this many
-        seconds (0: sleep only); `quiet_gc`: the garbage collector runs only after the sends."""
+        seconds (0: sleep only); `quiet_gc`: the garbage collector runs only after the sends;
+        `prewarm_s`: wake this long before each tick for `_prewarm` (0: sleep to the tick)."""
         self.rx_clock = rx_clock
+        self.prewarm_s = prewarm_s
         self._clock = clock
         self._wait = DeadlineWait(clock, sleep, spin_s)
         self.drain_budget_s = DRAIN_BUDGET * self.tick_s
@@ -407,6 +437,15 @@ class EcuService:
                 self.skipped_ticks += missed
             if self.max_starts is not None and self.reports >= self.max_starts:
                 break
+            if self.prewarm_s:
+                sleep(max(0.0, deadline - self.prewarm_s - clock()))
+                if clock() < deadline - PREWARM_MIN_S:
+                    c0 = cpu_clock()
+                    self._prewarm()
+                    if len(self.prewarm_cpu_s) < 100000:
+                        self.prewarm_cpu_s.append(cpu_clock() - c0)
+                else:
+                    self.prewarms_skipped += 1
             sleep(max(0.0, deadline - clock()))
         return 0
 
@@ -422,6 +461,8 @@ class EcuService:
                 "drain_deferred": self.drain_deferred,
                 "tick_ms_p50": pct(costs, 0.5), "tick_ms_p99": pct(costs, 0.99), "tick_ms_max": pct(costs, 1.0),
                 "tick_cpu_ms_p99": pct(cpu, 0.99), "tick_cpu_ms_max": pct(cpu, 1.0),
+                "prewarm_cpu_ms_p50": pct(self.prewarm_cpu_s, 0.5), "prewarm_cpu_ms_p99": pct(self.prewarm_cpu_s, 0.99),
+                "prewarms_skipped": self.prewarms_skipped,
                 "send_late_ms_p50": pct(self.send_late_s, 0.5), "send_late_ms_p99": pct(self.send_late_s, 0.99),
                 "send_late_ms_max": pct(self.send_late_s, 1.0),
                 "wake_late_ms_p50": pct(self.wake_late_s, 0.5), "wake_late_ms_p99": pct(self.wake_late_s, 0.99),

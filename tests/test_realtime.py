@@ -47,7 +47,55 @@ def test_the_quiet_collector_runs_only_when_called_and_what_is_due():
 
 @pytest.mark.parametrize("args,message", [(["--sched-fifo", "0"], "--sched-fifo must be between 1 and 99"),
                                           (["--spin-ms", "15"], "--spin-ms must be between 0 and half"),
+                                          (["--prewarm-ms", "-1"], "--prewarm-ms must be between 0 and half"),
                                           (["--sched-fifo", "5", "--cpus", "x"], "--cpus: not a comma-separated")])
 def test_bad_real_time_options_are_one_error_line(args, message):
     r = subprocess.run([sys.executable, "-m", "ecu", *args], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.startswith(f"error: {message}") and "Traceback" not in r.stderr
+
+
+def _ticked(path, prewarm: bool):
+    """An EcuService on a replay of the plant log, ticking every 20 ms of its clock, with
+    EcuService._prewarm before every tick or not: (every frame it sent, its events, the ESKF's
+    state, the decoder's counts)."""
+    import can
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import EcuService
+    from tools.rig.replay_bus import ReplayBus
+    bus, events = ReplayBus(), []
+    service = EcuService(bus, EcuPipeline(), emit=events.append)
+    with can.LogReader(str(path)) as reader:
+        msgs = list(reader)
+    k, now = 0, msgs[0].timestamp
+    while k < len(msgs):
+        while k < len(msgs) and msgs[k].timestamp <= now + 1e-9:
+            bus.append(msgs[k])
+            k += 1
+        if prewarm:
+            service._prewarm()
+        service.tick(now)
+        now += 0.02
+    sent = [(m.arbitration_id, bytes(m.data)) for m in bus.sent]
+    events = [{k: v for k, v in e.items() if k != "analysis_ms"} for e in events]     # (its run time)
+    eskf = service.pipeline.eskf
+    return sent, events, (eskf.x.tolist(), eskf.P.tolist(), eskf.anchors), dict(service.decoder.counts)
+
+
+def test_the_prewarm_changes_nothing_the_ecu_sends_or_learns(tmp_path):
+    """run()'s prewarm before each tick runs the tick's work on scratch copies: the frames sent
+    (payloads with their alive counters and CRCs), the events and the estimate are the same."""
+    log = tmp_path / "plant.log"
+    subprocess.run([sys.executable, "-m", "plant", "--log", str(log), "--starts", "2", "--idle", "0.3",
+                    "--initial-rest", "0.2", "--speed-noise-rpm", "0.5"], cwd=ROOT, check=True,
+                   capture_output=True, timeout=120)
+    plain, warmed = _ticked(log, False), _ticked(log, True)
+    assert sum(e["event"] == "report" for e in plain[1]) == 2
+    assert len(plain[0]) > 100
+    assert warmed == plain
+
+
+def test_the_ecu_cli_mirrors_the_real_time_defaults():
+    import ecu.__main__ as cli
+    import ecu.realtime
+    import ecu.service
+    assert (cli.SPIN_S, cli.PREWARM_S) == (ecu.realtime.SPIN_S, ecu.service.PREWARM_S)

@@ -80,7 +80,8 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
                                                     "tick_ms_max", "tick_cpu_ms_p99", "tick_cpu_ms_max", "reports",
                                                     "send_late_ms_p50", "send_late_ms_p99", "send_late_ms_max",
                                                     "wake_late_ms_p50", "wake_late_ms_p99", "wake_late_ms_max",
-                                                    "gc_collections")},
+                                                    "gc_collections", "prewarm_cpu_ms_p50", "prewarm_cpu_ms_p99",
+                                                    "prewarms_skipped")},
                 "startup": {"ecu_ready_s": round(t_ecu_ready - t_ecu, 3),
                             "ecu_first_frame_s": _first_after(t, ids, 0x200, t_ecu),
                             "plant_ready_s": round(t_plant_ready - t_plant, 3),
@@ -204,11 +205,13 @@ def two_process_run(cycle_ms: float, seconds: float, ecu_args=()) -> dict:
     return {"cycle_ms": cycle_ms, "seconds": seconds, "ticks": s.get("ticks"), "overruns": s.get("overruns"),
             "tick_ms_p50": s.get("tick_ms_p50"), "tick_ms_p99": s.get("tick_ms_p99"),
             "tick_ms_max": s.get("tick_ms_max"), "tick_cpu_ms_p99": s.get("tick_cpu_ms_p99"),
+            "prewarm_cpu_ms_p99": s.get("prewarm_cpu_ms_p99"), "prewarms_skipped": s.get("prewarms_skipped"),
             "reports": s.get("reports"), "analysis_ms_max": max(r["analysis_ms"], default=None),
             "analysis_ms": r["analysis_ms"], "jitter_ms_p99": jitter, "sched_fifo": (r.get("ecu_timing") or {}).get("sched_fifo")}
 
 
-LIVE_FIGURES = ("tick_ms_p50", "tick_ms_p99", "tick_ms_max", "tick_cpu_ms_p99", "overruns", "analysis_ms_max")
+LIVE_FIGURES = ("tick_ms_p50", "tick_ms_p99", "tick_ms_max", "tick_cpu_ms_p99", "prewarm_cpu_ms_p99", "overruns",
+                "analysis_ms_max")
 
 
 def two_process_figures(cycles_ms=(10.0, 1.0), seconds: float = 15.0, repeat: int = 3, ecu_args=()) -> dict:
