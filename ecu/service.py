@@ -119,7 +119,10 @@ class EcuService:
         self.tick_cpu_s: list[float] = []       # CPU time of each tick (this thread)
         self.prewarm_s = 0.0                     # run(): the tick's prewarm this long before it (0: none)
         self.prewarm_cpu_s: list[float] = []    # CPU time of each prewarm (this thread)
+        self.prewarms = self.prewarms_late = 0  # prewarms run, and those that ran past their tick
         self.prewarms_skipped = 0               # woken too late for one: the tick came first
+        self.prewarm_stopped = None             # ms the last prewarm ran past its tick, where run() then
+        # stopped them (3 or more late, over 1 % of those run)
         self.overruns_starved = 0                # overruns whose tick needed less CPU than a period
         # run() sets this to the clock of the bus's receive timestamps (time.time for python-can's
         # live interfaces): a frame then counts as received when it arrived, not when the tick
@@ -444,6 +447,12 @@ class EcuService:
                     self._prewarm()
                     if len(self.prewarm_cpu_s) < 100000:
                         self.prewarm_cpu_s.append(cpu_clock() - c0)
+                    if clock() > deadline:          # it delayed the tick
+                        self.prewarms_late += 1
+                        if self.prewarms_late >= 3 and self.prewarms_late > 0.01 * self.prewarms:
+                            # a machine too slow for it (the vcan VM's emulated CPU): no more
+                            self.prewarm_s, self.prewarm_stopped = 0.0, round(1e3 * (clock() - deadline), 3)
+                    self.prewarms += 1
                 else:
                     self.prewarms_skipped += 1
             sleep(max(0.0, deadline - clock()))
@@ -462,7 +471,8 @@ class EcuService:
                 "tick_ms_p50": pct(costs, 0.5), "tick_ms_p99": pct(costs, 0.99), "tick_ms_max": pct(costs, 1.0),
                 "tick_cpu_ms_p99": pct(cpu, 0.99), "tick_cpu_ms_max": pct(cpu, 1.0),
                 "prewarm_cpu_ms_p50": pct(self.prewarm_cpu_s, 0.5), "prewarm_cpu_ms_p99": pct(self.prewarm_cpu_s, 0.99),
-                "prewarms_skipped": self.prewarms_skipped,
+                "prewarms": self.prewarms, "prewarms_late": self.prewarms_late, "prewarms_skipped": self.prewarms_skipped,
+                "prewarm_stopped_ms": self.prewarm_stopped,
                 "send_late_ms_p50": pct(self.send_late_s, 0.5), "send_late_ms_p99": pct(self.send_late_s, 0.99),
                 "send_late_ms_max": pct(self.send_late_s, 1.0),
                 "wake_late_ms_p50": pct(self.wake_late_s, 0.5), "wake_late_ms_p99": pct(self.wake_late_s, 0.99),

@@ -99,3 +99,32 @@ def test_the_ecu_cli_mirrors_the_real_time_defaults():
     import ecu.realtime
     import ecu.service
     assert (cli.SPIN_S, cli.PREWARM_S) == (ecu.realtime.SPIN_S, ecu.service.PREWARM_S)
+
+
+def test_prewarms_that_delay_their_ticks_are_stopped():
+    """On a machine too slow for the prewarm (the vcan VM's emulated CPU), run() stops it once
+    three have run past their tick (over 1 % of those run), and says so in its summary."""
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import EcuService
+    from tools.rig.replay_bus import ReplayBus
+    service = EcuService(ReplayBus(), EcuPipeline(), emit=lambda e: None)
+    now = [0.0]
+
+    def sleep(s):
+        now[0] += max(0.0, s)
+
+    def slow_prewarm():
+        now[0] += 0.003                     # 3 ms, woken 1.5 ms before the tick: 1.5 ms late
+
+    service._prewarm = slow_prewarm
+    tick = service.tick
+
+    def counted(t, send_at=None):
+        tick(t, send_at)
+        service.stop_requested = service.ticks >= 50
+
+    service.tick = counted
+    service.run(clock=lambda: now[0], sleep=sleep, cpu_clock=lambda: now[0], spin_s=0.0, quiet_gc=False)
+    s = service.summary()
+    assert service.ticks == 50 and (s["prewarms"], s["prewarms_late"]) == (3, 3)
+    assert s["prewarm_stopped_ms"] == pytest.approx(1.5) and service.prewarm_s == 0.0
