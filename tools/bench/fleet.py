@@ -18,7 +18,7 @@ figure; the machine is shared, so compare within the run):
   and median, and the CPU each run cost the machine;
 * a re-run with nothing changed against the first run, both with the cache: in-process
   (run_fleet + the table), and the CLI as a user runs it (a fresh interpreter: imports,
-  hashing pre-check, cache reads, the table);
+  hashing pre-check, cache reads; the table left as the CLI's previous run wrote it);
 * what 100,000 starts need on N workers, from these figures.
 
 "Cores obtained" is the workers' CPU seconds per wall second: on a shared machine (and with
@@ -140,6 +140,9 @@ def fleet_scaling(tmp: Path, sizes=(10, 100, 1000), throughput_logs: int = 100, 
     write_table(run_fleet(entries, cache).rows, table)
     rerun_s = time.perf_counter() - t0
     first_s = per_size[-1]["first_run_wall_s"]          # (the run that filled the cache)
+    # the CLI twice: the first writes the table and notes it in the cache (as a user's first CLI
+    # run would have), the second is the re-run measured
+    run_child([PY, "-m", "tools.fleet", str(root), "--out", str(table), "--cache", str(cache), "-q"])
     cli = run_child([PY, "-m", "tools.fleet", str(root), "--out", str(table), "--cache", str(cache), "-q"])
     cli_first_s = first_s + up2          # a CLI first run pays the pool's start-up too
     out["rerun"] = {"logs": len(entries), "first_s": first_s, "rerun_in_process_s": round(rerun_s, 3),
