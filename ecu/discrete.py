@@ -74,6 +74,12 @@ _STEP_FORMS: dict = {}        # step_form(): (id of a _DISCRETE entry, ts) → i
 _PATH_FORMS: dict = {}        # path_form(): (ids of _DISCRETE entries, scale) → its composition
 _TRANSITIONS: dict = {}       # transition(): id of a _DISCRETE entry → its [[Φ, Γ], [0, I]]
 _DISCRETE_MAX = 512
+# path_form()'s compositions and transition()'s maps kept at most (a model's crossings take ~16
+# paths over its 5 segments; a live ECU that learns a model a start kept ~400 and ~130 of them
+# between clears of _DISCRETE: its RSS grew by 1.16 MB over 200 starts against 0.38 before them,
+# tools.bench's memory row; with these bounds 0.55-0.6)
+_PATH_FORMS_MAX = 64
+_TRANSITIONS_MAX = 64
 
 
 def discretised(a, b, g, qc, h: float, method: str):
@@ -126,6 +132,8 @@ def path_form(path: list, scale: float | None):
     key = (tuple(id(mats) for mats in path), scale)
     form = _PATH_FORMS.get(key)
     if form is None or any(a is not b for a, b in zip(form[3], path)):   # (the entries' ids are their own)
+        if len(_PATH_FORMS) >= _PATH_FORMS_MAX:
+            _PATH_FORMS.clear()
         phi, q = np.eye(6), np.zeros((6, 6))
         for phi_k, _, q_k, phi_k_t in path:
             phi = phi_k.dot(phi)
@@ -146,6 +154,8 @@ def transition(mats):
     sub-step of the mean is one product.  Read-only, shared like `mats`."""
     form = _TRANSITIONS.get(id(mats))
     if form is None or form[1] is not mats:
+        if len(_TRANSITIONS) >= _TRANSITIONS_MAX:
+            _TRANSITIONS.clear()
         phi, gam = mats[0], mats[1]
         n, m = phi.shape[0], gam.shape[1]
         a = np.eye(n + m)
