@@ -244,8 +244,8 @@ class Eskf:
         p = Φ₄·P·Φ₄ᵀ + Q with the mean-speed scaling folded into the cached matrices
         (_step_matrices); across a segment boundary it is split into SUBSTEPS sub-steps."""
         v = self._v
-        bounds = self._bounds if self._bounds_sorted else None
-        seg0 = bisect_right(bounds, v.item(2)) if bounds is not None else self.segment(v.item(2))
+        segment = self.segment
+        seg0 = segment(v.item(2))
         if ts != self._last_ts:                 # (the input cycle: one lookup per change, not per step)
             self._last_ts, self._last_steps = ts, self._per_segment(self._steps_by_ts, ts)
             self._last_spans = self._spans_of(ts)
@@ -257,8 +257,7 @@ class Eskf:
         v[4] = isg_torque
         s = m.dot(v)
         jac, jac_t, big, jac_h, jac_r, big_p, big_ph, s_inv = self._buffers
-        theta = s.item(2)
-        if (bisect_right(bounds, theta) if bounds is not None else self.segment(theta)) != seg0:
+        if segment(s.item(2)) != seg0:
             s, p = self._predict(ts, isg_torque, SUBSTEPS, scale=ts)
         else:
             p = phi4.dot(self.P).dot(phi4_t)
@@ -360,9 +359,7 @@ class Eskf:
             del history[0]
         if self._chain[seg][0] != 0.0:
             if len(history) == long_span + 1:
-                implied, mean_u = self._implied_over(long_span, ts)
-                if abs(implied) < self.tuning.unloaded_nm:      # (_unload's first test, before the call)
-                    self._unload(implied, mean_u)
+                self._unload(*self._implied_over(long_span, ts))
             return
         if len(history) < span + 1:
             return

@@ -262,11 +262,7 @@ class InputDecoder:
             self._reject("range")
             return False
         if step is not None:
-            conflict = stream.conflict
-            if conflict.n or conflict.active:
-                conflict.note(False)
-            else:
-                conflict.flags.append(False)        # (ConflictMonitor.note's clean-window case, without the call)
+            stream.conflict.note(False)
         stream.last_data = data
         return self._commit(stream, t, values, step, now)
 
