@@ -113,7 +113,8 @@ def run(args) -> int:
                       args.dask or "local", progress=progress, check=options)
     from tools.fleet.cache import record_table, table_up_to_date
     # nothing new (the same results, vehicles and sources): the table already written stays
-    written = table_up_to_date(cache_path, out, fleet.rows_digest) if cache_path and fleet.rows_digest else None
+    digest = fleet.rows_digest if cache_path else None
+    written = table_up_to_date(cache_path, out, digest) if digest else None
     up_to_date = written is not None
     if not up_to_date:
         from tools.fleet.table import write_table
@@ -121,8 +122,8 @@ def run(args) -> int:
             written = write_table(fleet.rows, out)
         except OSError as exc:
             raise UsageError(f"--out {args.out}: cannot write: {exc.strerror or exc}") from None
-        if cache_path and fleet.rows_digest:
-            record_table(cache_path, out, written, fleet.rows_digest)
+        if digest:
+            record_table(cache_path, out, written, digest)
     if write_report is not None:
         write_report(fleet.rows, Path(args.report))
     if not args.quiet:

@@ -16,7 +16,6 @@ import time
 from pathlib import Path
 
 from tools.fleet import table as table_module
-
 from tools.fleet.cache import ResultCache, options_fingerprint
 from tools.fleet.table import rows_of, sort_rows
 from tools.fleet.version import tool_version
