@@ -62,6 +62,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prewarm-ms", type=float, default=1000 * PREWARM_S, metavar="MS",
                    help=f"wake MS before each tick and run its work once on scratch copies, so that the "
                         f"tick finds it in the CPU's caches (default {1000 * PREWARM_S:g}; 0: off)")
+    p.add_argument("--idle-rx", action=argparse.BooleanOptionalAction, default=True,
+                   help="between ticks, wait on the bus and check and decode each frame as it arrives; "
+                        "the tick then feeds its samples to the estimator (default); --no-idle-rx: sleep, and "
+                        "the tick receives and decodes every frame itself")
     p.add_argument("--gc", choices=("quiet", "auto"), default="quiet",
                    help="quiet (default): Python's garbage collector runs only right after the cyclic "
                         "sends; auto: whenever the interpreter decides")
@@ -189,8 +193,10 @@ def run(args) -> int:
                       "model": model.as_dict(), "from_store": from_store,
                       "timing": {"sched_fifo": args.sched_fifo if args.sched_fifo is not None and not any(
                           w.startswith("SCHED_FIFO") for w in warnings) else None,
-                          "spin_ms": args.spin_ms, "prewarm_ms": args.prewarm_ms, "gc": args.gc}})
-        service.run(spin_s=args.spin_ms / 1000.0, quiet_gc=args.gc == "quiet", prewarm_s=args.prewarm_ms / 1000.0)
+                          "spin_ms": args.spin_ms, "prewarm_ms": args.prewarm_ms, "idle_rx": args.idle_rx,
+                          "gc": args.gc}})
+        service.run(spin_s=args.spin_ms / 1000.0, quiet_gc=args.gc == "quiet", prewarm_s=args.prewarm_ms / 1000.0,
+                    idle_rx=args.idle_rx)
     finally:
         bus.shutdown()
         if store is not None:

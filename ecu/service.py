@@ -1,11 +1,15 @@
 """The ECU's 20 ms tick loop: bus in, estimator, bus out.  The thin I/O edge of the pipeline.
 
+Between ticks (run(), `_idle`) the ECU waits on the bus, and each frame is checked, decoded
+and aligned (ecu.frames) when it arrives, as a COM stack's reception does; at most DRAIN_BUDGET
+of the period's CPU goes to it, what comes after that waits in the socket for the tick.
 Each tick, against absolute monotonic deadlines (t0 + k·tick, no sleep accumulation):
-1. drain every frame received since the last tick (non-blocking recv, capped per tick; live,
-   at most DRAIN_BUDGET of the period: a backlog is drained over the next ticks);
-2. validate/decode/align them (ecu.frames) and feed the samples in sequence order to the
-   pipeline — the estimator runs on the frames' own time base, so a late tick delays results
-   but does not change them;
+1. drain every frame still in the socket (non-blocking recv, capped per tick; live, at most
+   DRAIN_BUDGET of the period: a backlog is drained over the next ticks), checked, decoded
+   and aligned likewise;
+2. feed the samples received since the last tick, in sequence order, to the pipeline (the
+   ESKF's steps) — the estimator runs on the frames' own time base, so a late tick delays
+   results but does not change them;
 3. input timeouts (no accepted frame for 3 cycles): fault flag and the estimate marked invalid;
    a running start is bridged over a gap the E2E counter can still count (the estimator
    predicts across it, the window marks the cycles lost, the learning takes them as unknowns)
@@ -80,6 +84,10 @@ _WARMED_ANALYSES: set = set()     # EcuService._warm_analysis: (cycle s, setting
 # the tick instead of the sleep: 0.78 / 2.16 ms, no better.
 PREWARM_S = 0.0015
 PREWARM_MIN_S = 0.0005
+# run()'s reception between ticks (EcuService._idle), against the tick's own receiving (--no-idle-rx),
+# 2 x 12 s each (08:03, quiet host), plant + ECU, SCHED_FIFO: tick wall p99 at 10 ms input 0.77-0.78
+# against 0.83-1.06 ms, at 1 ms input 1.22-1.65 against 2.14-2.46 ms (the frames taken off the
+# socket between ticks but decoded in the tick: 0.79-0.83 / 1.91-2.43 ms)
 
 
 class EcuService:
@@ -132,6 +140,13 @@ class EcuService:
         # kept the ECU off the CPU) to this, so that the estimator and the sends still fit
         self.drain_budget_s = None
         self.drain_deferred = 0
+        # run(): frames received and decoded between ticks (_idle), within DRAIN_BUDGET of the
+        # period's CPU (idle_rx False: the tick receives them all)
+        self.idle_rx = False
+        self.idle_rx_frames = 0
+        self.idle_rx_stopped = 0                 # intervals whose budget ran out (a flood)
+        self.idle_rx_cpu_s: list[float] = []     # CPU time received between two ticks (this thread)
+        self._idle_cpu_s = 0.0                   # ... so far in this interval
         self._clock = time.monotonic             # run() sets the one it uses
         self._wait = DeadlineWait(spin_s=0.0)    # run() sets the one it uses (sleep, then spin)
         self.waited_s = 0.0                      # the last tick's wait for its send point
@@ -400,12 +415,15 @@ class EcuService:
 
     def run(self, clock=time.monotonic, sleep=time.sleep, rx_clock=time.time,
             cpu_clock=time.thread_time, spin_s: float = SPIN_S, quiet_gc: bool = True,
-            prewarm_s: float = PREWARM_S) -> int:
+            prewarm_s: float = PREWARM_S, idle_rx: bool = True) -> int:
         """The tick loop until stopped; `spin_s`: the send point's wait spins its last this many
         seconds (0: sleep only); `quiet_gc`: the garbage collector runs only after the sends;
-        `prewarm_s`: wake this long before each tick for `_prewarm` (0: sleep to the tick)."""
+        `prewarm_s`: wake this long before each tick for `_prewarm` (0: sleep to the tick);
+        `idle_rx`: between ticks, wait on the bus and take in each frame as it arrives (`_idle`;
+        False: sleep, and the tick receives them all)."""
         self.rx_clock = rx_clock
         self.prewarm_s = prewarm_s
+        self.idle_rx = idle_rx
         self._clock = clock
         self._wait = DeadlineWait(clock, sleep, spin_s)
         self.drain_budget_s = DRAIN_BUDGET * self.tick_s
@@ -440,8 +458,11 @@ class EcuService:
                 self.skipped_ticks += missed
             if self.max_starts is not None and self.reports >= self.max_starts:
                 break
+            if len(self.idle_rx_cpu_s) < 100000 and self.idle_rx:
+                self.idle_rx_cpu_s.append(self._idle_cpu_s)
+            self._idle_cpu_s = 0.0
             if self.prewarm_s:
-                sleep(max(0.0, deadline - self.prewarm_s - clock()))
+                self._idle(deadline - self.prewarm_s, clock, sleep, cpu_clock)
                 if clock() < deadline - PREWARM_MIN_S:
                     c0 = cpu_clock()
                     self._prewarm()
@@ -455,8 +476,38 @@ class EcuService:
                     self.prewarms += 1
                 else:
                     self.prewarms_skipped += 1
-            sleep(max(0.0, deadline - clock()))
+            self._idle(deadline, clock, sleep, cpu_clock)
         return 0
+
+    def _idle(self, until: float, clock, sleep, cpu_clock) -> None:
+        """Wait until `until` (the ticks' clock).  With idle_rx, on the bus: each frame that
+        arrives meanwhile is checked, decoded and aligned at once (InputDecoder.accept, with its
+        arrival time), until DRAIN_BUDGET of the period's CPU is used (then what comes waits in
+        the socket for the tick's drain) or a receive fails (counted; the rest of the wait is a
+        sleep)."""
+        if self.idle_rx:
+            recv, accept, decoder = self.bus.recv, self.decoder.accept, self.decoder
+            budget, c0, n = DRAIN_BUDGET * self.tick_s - self._idle_cpu_s, cpu_clock(), 0
+            while budget > 0:
+                left = until - clock()
+                if left <= 0:
+                    break
+                try:
+                    msg = recv(timeout=left)
+                except (can.CanError, OSError, ValueError):
+                    self.recv_errors += 1
+                    decoder.rejected["malformed"] += 1
+                    break
+                if msg is None:
+                    break
+                accept(msg, clock())
+                n += 1
+                if n % 16 == 0 and cpu_clock() - c0 > budget:
+                    self.idle_rx_stopped += 1
+                    break
+            self.idle_rx_frames += n
+            self._idle_cpu_s += cpu_clock() - c0
+        sleep(max(0.0, until - clock()))
 
     def summary(self) -> dict:
         def pct(values, q):
@@ -473,6 +524,8 @@ class EcuService:
                 "prewarm_cpu_ms_p50": pct(self.prewarm_cpu_s, 0.5), "prewarm_cpu_ms_p99": pct(self.prewarm_cpu_s, 0.99),
                 "prewarms": self.prewarms, "prewarms_late": self.prewarms_late, "prewarms_skipped": self.prewarms_skipped,
                 "prewarm_stopped_ms": self.prewarm_stopped,
+                "idle_rx_frames": self.idle_rx_frames, "idle_rx_stopped": self.idle_rx_stopped,
+                "idle_rx_cpu_ms_p50": pct(self.idle_rx_cpu_s, 0.5), "idle_rx_cpu_ms_p99": pct(self.idle_rx_cpu_s, 0.99),
                 "send_late_ms_p50": pct(self.send_late_s, 0.5), "send_late_ms_p99": pct(self.send_late_s, 0.99),
                 "send_late_ms_max": pct(self.send_late_s, 1.0),
                 "wake_late_ms_p50": pct(self.wake_late_s, 0.5), "wake_late_ms_p99": pct(self.wake_late_s, 0.99),

@@ -81,17 +81,74 @@ def _ticked(path, prewarm: bool):
     return sent, events, (eskf.x.tolist(), eskf.P.tolist(), eskf.anchors), dict(service.decoder.counts)
 
 
-def test_the_prewarm_changes_nothing_the_ecu_sends_or_learns(tmp_path):
-    """run()'s prewarm before each tick runs the tick's work on scratch copies: the frames sent
-    (payloads with their alive counters and CRCs), the events and the estimate are the same."""
-    log = tmp_path / "plant.log"
+@pytest.fixture(scope="module")
+def two_start_log(tmp_path_factory):
+    log = tmp_path_factory.mktemp("realtime") / "plant.log"
     subprocess.run([sys.executable, "-m", "plant", "--log", str(log), "--starts", "2", "--idle", "0.3",
                     "--initial-rest", "0.2", "--speed-noise-rpm", "0.5"], cwd=ROOT, check=True,
                    capture_output=True, timeout=120)
-    plain, warmed = _ticked(log, False), _ticked(log, True)
+    return log
+
+
+def test_the_prewarm_changes_nothing_the_ecu_sends_or_learns(two_start_log):
+    """run()'s prewarm before each tick runs the tick's work on scratch copies: the frames sent
+    (payloads with their alive counters and CRCs), the events and the estimate are the same."""
+    plain, warmed = _ticked(two_start_log, False), _ticked(two_start_log, True)
     assert sum(e["event"] == "report" for e in plain[1]) == 2
     assert len(plain[0]) > 100
     assert warmed == plain
+
+
+def _run_live(path, idle_rx: bool, speed: float = 5.0):
+    """EcuService.run() on a python-can virtual bus, on the real clock, while a thread sends the
+    plant log's frames onto it with their recorded timestamps at `speed` x real time: (the start
+    reports, the ESKF's state, the decoder's counts, the run's summary)."""
+    import threading
+
+    import can
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import EcuService
+    with can.LogReader(str(path)) as reader:
+        msgs = list(reader)
+    channel = f"idle-rx-{idle_rx}-{time.monotonic_ns()}"
+    rx = can.Bus(interface="virtual", channel=channel)
+    tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    events = []
+    service = EcuService(rx, EcuPipeline(), emit=events.append)
+
+    def send():
+        t0, w0 = msgs[0].timestamp, time.monotonic()
+        for m in msgs:
+            time.sleep(max(0.0, (m.timestamp - t0) / speed - (time.monotonic() - w0)))
+            tx.send(m)
+        time.sleep(0.3)
+        service.stop_requested = True
+
+    sender = threading.Thread(target=send, daemon=True)
+    sender.start()
+    try:
+        service.run(quiet_gc=False, idle_rx=idle_rx)
+    finally:
+        sender.join(5)
+        tx.shutdown()
+        rx.shutdown()
+    reports = [{k: v for k, v in e.items() if k != "analysis_ms"} for e in events if e["event"] == "report"]
+    eskf = service.pipeline.eskf
+    return reports, (eskf.x.tolist(), eskf.P.tolist()), dict(service.decoder.counts), service.summary()
+
+
+def test_frames_taken_in_between_ticks_give_what_the_ticks_gave(two_start_log):
+    """run() takes in each frame as it arrives between ticks (idle_rx); the estimator runs on the
+    frames' own time base, so the start reports and the final estimate are those of a run whose
+    ticks receive every frame themselves, and every frame is read.  Real clock, real threads, a
+    python-can virtual bus."""
+    between, ticked = _run_live(two_start_log, True), _run_live(two_start_log, False)
+    assert len(between[0]) == 2 and between[0] == ticked[0]
+    assert between[1] == ticked[1] and between[2] == ticked[2]
+    assert between[2]["read"] > 1000 and between[3]["recv_errors"] == ticked[3]["recv_errors"] == 0
+    # most frames came in between ticks (a few arrive while a tick runs), none when it is off
+    assert between[3]["idle_rx_frames"] > 0.8 * between[2]["read"] and ticked[3]["idle_rx_frames"] == 0
+    assert between[3]["idle_rx_cpu_ms_p50"] is not None and ticked[3]["idle_rx_cpu_ms_p50"] is None
 
 
 def test_the_ecu_cli_mirrors_the_real_time_defaults():

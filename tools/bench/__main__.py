@@ -273,6 +273,8 @@ def table(r: dict, cfg: dict) -> str:
         row("live", "  tick wall max", mmm("tick_ms_max") + (f"  (in-process {_f(inproc['max'], ' ms', 3)})" if inproc else ""))
         row("live", "  tick CPU p99 (ECU thread)", mmm("tick_cpu_ms_p99"))
         row("live", "  prewarm CPU p99 (ECU thread, before each tick; ecu.service.PREWARM_S)", mmm("prewarm_cpu_ms_p99"))
+        row("live", "  frames taken in between ticks: CPU p99 per period (ECU thread; ecu.service EcuService._idle)",
+            mmm("idle_rx_cpu_ms_p99"))
         row("live", "  overruns", mmm("overruns", ""))
         row("live", "  post-start analysis, the run's longest", mmm("analysis_ms_max"))
         for name in ("EcuTorqueEstimate", "EcuStatus"):

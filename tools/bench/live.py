@@ -82,7 +82,8 @@ def timing_run(seconds: float, ecu_args=(), plant_args=()) -> dict:
                                                     "wake_late_ms_p50", "wake_late_ms_p99", "wake_late_ms_max",
                                                     "gc_collections", "prewarm_cpu_ms_p50", "prewarm_cpu_ms_p99",
                                                     "prewarms", "prewarms_late", "prewarms_skipped",
-                                                    "prewarm_stopped_ms")},
+                                                    "prewarm_stopped_ms", "idle_rx_frames", "idle_rx_stopped",
+                                                    "idle_rx_cpu_ms_p50", "idle_rx_cpu_ms_p99")},
                 "startup": {"ecu_ready_s": round(t_ecu_ready - t_ecu, 3),
                             "ecu_first_frame_s": _first_after(t, ids, 0x200, t_ecu),
                             "plant_ready_s": round(t_plant_ready - t_plant, 3),
@@ -207,11 +208,13 @@ def two_process_run(cycle_ms: float, seconds: float, ecu_args=()) -> dict:
             "tick_ms_p50": s.get("tick_ms_p50"), "tick_ms_p99": s.get("tick_ms_p99"),
             "tick_ms_max": s.get("tick_ms_max"), "tick_cpu_ms_p99": s.get("tick_cpu_ms_p99"),
             "prewarm_cpu_ms_p99": s.get("prewarm_cpu_ms_p99"), "prewarms_skipped": s.get("prewarms_skipped"),
+            "idle_rx_cpu_ms_p99": s.get("idle_rx_cpu_ms_p99"), "idle_rx_frames": s.get("idle_rx_frames"),
             "reports": s.get("reports"), "analysis_ms_max": max(r["analysis_ms"], default=None),
             "analysis_ms": r["analysis_ms"], "jitter_ms_p99": jitter, "sched_fifo": (r.get("ecu_timing") or {}).get("sched_fifo")}
 
 
-LIVE_FIGURES = ("tick_ms_p50", "tick_ms_p99", "tick_ms_max", "tick_cpu_ms_p99", "prewarm_cpu_ms_p99", "overruns",
+LIVE_FIGURES = ("tick_ms_p50", "tick_ms_p99", "tick_ms_max", "tick_cpu_ms_p99", "prewarm_cpu_ms_p99",
+                "idle_rx_cpu_ms_p99", "overruns",
                 "analysis_ms_max")
 
 
