@@ -84,10 +84,11 @@ _WARMED_ANALYSES: set = set()     # EcuService._warm_analysis: (cycle s, setting
 # the tick instead of the sleep: 0.78 / 2.16 ms, no better.
 PREWARM_S = 0.0015
 PREWARM_MIN_S = 0.0005
-# run()'s reception between ticks (EcuService._idle), against the tick's own receiving (--no-idle-rx),
-# 2 x 12 s each (08:03, quiet host), plant + ECU, SCHED_FIFO: tick wall p99 at 10 ms input 0.77-0.78
-# against 0.83-1.06 ms, at 1 ms input 1.22-1.65 against 2.14-2.46 ms (the frames taken off the
-# socket between ticks but decoded in the tick: 0.79-0.83 / 1.91-2.43 ms)
+# run()'s reception between ticks (EcuService._idle): plant + ECU under SCHED_FIFO, 2 x 12 s each,
+# against the tick's own receiving (--no-idle-rx) in the same run (2026-12-20 08:08): tick wall p99
+# at 10 ms input 0.85 / 0.60 ms against 1.20 / 1.48, at 1 ms input 1.26 / 1.46 against 2.69 / 3.36.
+# Frames only taken off the socket between ticks and decoded in the tick (08:03): 0.83-1.06 /
+# 2.14-2.46 ms, against 0.77-0.78 / 1.22-1.65 decoded as they came.
 
 
 class EcuService:
