@@ -5,6 +5,7 @@ Signal values are physical (scaled) values in the DBC units (rpm, Nm, rad, Hz, .
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 from . import ALIVE_COUNTER, CRC, DbcError, e2e
@@ -22,6 +23,42 @@ class DecodeError(ValueError):
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def signal_writer(message):
+    """A packer of one message's signals, ``write(values) -> bytes``, equal to
+    ``message.encode(values, scaling=True, strict=True)`` where that succeeds: each value to its
+    raw integer by the signal's own cantools conversion (numeric_scaled_to_raw, so the same
+    rounding), ORed into one little-endian integer at its start bit.  None from write() where
+    cantools must decide (a value missing, not a finite number, outside its DBC range, a raw that does
+    not fit its bits): the caller then encodes with cantools, which raises its own error.  None
+    instead of a packer for a multiplexed or container message, a big-endian or float signal."""
+    if message.is_multiplexed() or getattr(message, "is_container", False):
+        return None
+    fields = []
+    for sig in message.signals:
+        if sig.byte_order != "little_endian" or sig.conversion.is_float or \
+                sig.start + sig.length > 8 * message.length:
+            return None
+        lo_raw = -(1 << (sig.length - 1)) if sig.is_signed else 0
+        fields.append((sig.name, sig.conversion.numeric_scaled_to_raw, sig.start, (1 << sig.length) - 1,
+                       lo_raw, lo_raw + (1 << sig.length) - 1, sig.minimum, sig.maximum))
+    length = message.length
+
+    def write(values: Mapping[str, float]) -> bytes | None:
+        payload = 0
+        for name, to_raw, start, mask, lo_raw, hi_raw, lo, hi in fields:
+            value = values.get(name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or \
+                    (lo is not None and value < lo) or (hi is not None and value > hi):
+                return None
+            raw = to_raw(value)
+            if not lo_raw <= raw <= hi_raw:
+                return None
+            payload |= (raw & mask) << start
+        return payload.to_bytes(length, "little")
+
+    return write
 
 
 class ProtectedEncoder:
@@ -48,6 +85,8 @@ class ProtectedEncoder:
                     crc.byte_order != "little_endian" or cnt.byte_order != "little_endian":
                 raise DbcError(f"{message_name}: E2E layout must be Crc 0|8 and AliveCounter 8|4 (Intel)")
         self.counter = 0  # next alive counter value to send
+        self._write = signal_writer(self.message)
+        self._names = frozenset(sigs)
 
     def encode(self, signals: Mapping[str, float]) -> bytes:
         """Encode physical ``signals`` (strict range check); returns the frame payload."""
@@ -57,10 +96,14 @@ class ProtectedEncoder:
             values[ALIVE_COUNTER] = self.counter
         if self.is_e2e:
             values[CRC] = 0
-        try:
-            data = self.message.encode(values, scaling=True, strict=True)
-        except Exception as exc:  # cantools raises several types (EncodeError, KeyError, ...)
-            raise EncodeError(f"{self.message.name}: cannot encode: {_one_line(exc)}") from exc
+        # the packer where it can (a fifth of cantools' time); cantools for the rest and for
+        # every error, which is then its own (a signal the message lacks is one too)
+        data = self._write(values) if self._write is not None and values.keys() <= self._names else None
+        if data is None:
+            try:
+                data = self.message.encode(values, scaling=True, strict=True)
+            except Exception as exc:  # cantools raises several types (EncodeError, KeyError, ...)
+                raise EncodeError(f"{self.message.name}: cannot encode: {_one_line(exc)}") from exc
         if self.is_e2e:
             data = e2e.protect(self.frame_id, data)
         if self.has_counter and not explicit:

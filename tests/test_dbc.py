@@ -1,5 +1,6 @@
 """Tests of the CAN contract package ``dbc`` (pure, fast)."""
 
+import math
 import subprocess
 import sys
 
@@ -198,6 +199,45 @@ def test_plain_encoder_fills_counter(db):
     frame = enc.encode({"FrequencyBandLow": 9.5, "FrequencyBandHigh": 12.25, "StartId": 63})
     assert codec.decode(db, 0x211, frame) == {"FrequencyBandLow": 9.5,
                                               "FrequencyBandHigh": 12.25, "StartId": 63}
+
+
+def _project_and_foreign_messages():
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    paths = sorted((root / "dbc").glob("*.dbc")) + sorted((root.parent / "shared" / "foreign-sim").glob("*.dbc"))
+    return [m for p in paths for m in cantools.database.load_file(str(p), strict=False).messages]
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data())
+def test_the_signal_writer_packs_what_cantools_packs(data):
+    """codec.signal_writer: the bytes of cantools' encode(scaling=True, strict=True) wherever it
+    returns any, over the project's DBCs (and the foreign simulator's beside it), for every set of values within the signals' DBC ranges;
+    None (ProtectedEncoder then asks cantools, which decides and raises) for a value out of its
+    range, not finite or missing."""
+    messages = [m for m in _project_and_foreign_messages() if codec.signal_writer(m) is not None]
+    assert len(messages) >= 10
+    msg = data.draw(st.sampled_from(messages), label="message")
+    values = {}
+    for sig in msg.signals:
+        lo = sig.minimum if sig.minimum is not None else -1e4
+        hi = sig.maximum if sig.maximum is not None else 1e4
+        span = hi - lo
+        values[sig.name] = data.draw(st.one_of(
+            st.floats(lo - 0.1 * span, hi + 0.1 * span), st.sampled_from([lo, hi, float("nan"), float("inf")]),
+            st.integers(int(lo) - 1, int(hi) + 1)), label=sig.name)
+    if data.draw(st.booleans(), label="drop one") and len(values) > 1:
+        values.pop(next(iter(values)))
+    try:
+        expected = msg.encode(values, scaling=True, strict=True)
+    except Exception:
+        expected = None
+    got = codec.signal_writer(msg)(values)
+    assert got is None or got == expected       # None: ProtectedEncoder asks cantools
+    inside = len(values) == len(msg.signals) and all(
+        math.isfinite(v) and (s.minimum is None or v >= s.minimum) and (s.maximum is None or v <= s.maximum)
+        for s, v in ((s, values[s.name]) for s in msg.signals))
+    assert (got is not None) == inside or expected is None
 
 
 def test_codec_errors(db):
