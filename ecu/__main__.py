@@ -15,7 +15,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 
-SPIN_S = 0.001       # = ecu.realtime.SPIN_S (not imported here: numpy must not load before the env above)
+SPIN_S = 0.002       # = ecu.realtime.SPIN_S (not imported here: numpy must not load before the env above)
 PREWARM_S = 0.0015   # = ecu.service.PREWARM_S (likewise)
 
 
@@ -56,12 +56,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "where the OS permits it (root, CAP_SYS_NICE or RLIMIT_RTPRIO); a 'warning:' line "
                         "on stderr for each step it refuses, the ECU then runs without it")
     p.add_argument("--cpus", metavar="LIST", help="with --sched-fifo: pin the ECU to these CPUs (e.g. 1 or 0,1)")
-    p.add_argument("--spin-ms", type=float, default=1000 * SPIN_S, metavar="MS",
+    p.add_argument("--spin-ms", type=float, metavar="MS",
                    help=f"the cyclic frames' send point: sleep until MS before it, spin the rest "
-                        f"(default {1000 * SPIN_S:g}; 0: sleep only)")
-    p.add_argument("--prewarm-ms", type=float, default=1000 * PREWARM_S, metavar="MS",
+                        f"(default {1000 * SPIN_S:g}, at most half of --tick-ms; 0: sleep only)")
+    p.add_argument("--prewarm-ms", type=float, metavar="MS",
                    help=f"wake MS before each tick and run its work once on scratch copies, so that the "
-                        f"tick finds it in the CPU's caches (default {1000 * PREWARM_S:g}; 0: off)")
+                        f"tick finds it in the CPU's caches (default {1000 * PREWARM_S:g}, at most half of "
+                        f"--tick-ms; 0: off)")
     p.add_argument("--idle-rx", action=argparse.BooleanOptionalAction, default=True,
                    help="between ticks, wait on the bus and check and decode each frame as it arrives; "
                         "the tick then feeds its samples to the estimator (default); --no-idle-rx: sleep, and "
@@ -109,6 +110,10 @@ def run(args) -> int:
         raise ValueError("--gear-ratio-tolerance must be between 0 and 100 (%)")
     if args.sched_fifo is not None and not 1 <= args.sched_fifo <= 99:
         raise ValueError("--sched-fifo must be between 1 and 99")
+    if args.spin_ms is None:            # the defaults fit any tick
+        args.spin_ms = min(1000 * SPIN_S, args.tick_ms / 2)
+    if args.prewarm_ms is None:
+        args.prewarm_ms = min(1000 * PREWARM_S, args.tick_ms / 2)
     if not 0.0 <= args.spin_ms <= args.tick_ms / 2:
         raise ValueError("--spin-ms must be between 0 and half of --tick-ms")
     if not 0.0 <= args.prewarm_ms <= args.tick_ms / 2:

@@ -22,11 +22,16 @@ TIMER_SLACK_NS = 1
 # 66 to 425 MB: the reserved heap and stacks)
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 # the coarse sleep ends this long before the deadline, the rest is spun on the clock (tuning
-# knob: in 60 s runs of tools.bench.live on the shared 2-core machine at load average 1-2 the
-# ECU under SCHED_FIFO woke p99 0.18 ms, at most 0.48 ms after its deadline, so 1 ms covers it;
-# under the default scheduler it woke p99 1.5-4 ms late, which no spin of this size covers;
-# the spin costs at most this much CPU per send)
-SPIN_S = 0.001
+# knob; the spin costs at most this much CPU per send).  With the send point 2 ms after the tick's
+# deadline (ecu.service.SEND_OFFSET_S), 2 ms means no sleep between the tick and its sends: a
+# send is late only where the tick itself woke over ~1.5 ms late.  10-minute runs of
+# `tools.bench --only bus --seconds 600` on the shared 2-core machine (2026-12-20), SCHED_FIFO:
+# 1 ms, 0.65 % steal: the ECU woke p99 0.88 ms late, sends p99 0.74 ms after their point,
+# EcuTorqueEstimate / EcuStatus jitter p99 0.76 / 0.94 ms (another at 0.11 % steal: 0.07 /
+# 0.11); 2 ms, 0.21 % steal: woke p99 1.11 ms late, yet sends p99 0.27 ms, jitter 0.09 / 0.20.
+# Under the default scheduler the ECU woke p99 1.5-4 ms late at other times, which no spin
+# of this size covers.
+SPIN_S = 0.002
 
 
 def _libc():
