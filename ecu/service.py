@@ -52,6 +52,7 @@ MAX_FRAMES_PER_TICK = 20000
 SEND_OFFSET_S = 0.002
 DRAIN_BUDGET = 0.4          # live: at most this fraction of the tick period spent receiving
 SATURATE_16 = 0xFFFF
+_FAILED = object()          # EcuService._recv: the receive failed
 
 
 class ClampingEncoder(ProtectedEncoder):
@@ -354,11 +355,8 @@ class EcuService:
             if budget_end is not None and n % 32 == 31 and time.perf_counter() > budget_end:
                 self.drain_deferred += 1        # the rest waits in the socket for the next tick
                 break
-            try:
-                msg = self.bus.recv(timeout=0)
-            except (can.CanError, OSError, ValueError):
-                self.recv_errors += 1
-                decoder.rejected["malformed"] += 1
+            msg = self._recv(0)
+            if msg is _FAILED:
                 continue
             if msg is None:
                 break
@@ -393,6 +391,16 @@ class EcuService:
         if late and not self.pipeline.in_progress:
             self.pipeline.reset_estimator()     # never run on stale data: restart when data returns
         self.timed_out = late
+
+    def _recv(self, timeout: float):
+        """One frame off the bus, None where none came within `timeout` s; _FAILED where the
+        receive failed (counted as a malformed frame)."""
+        try:
+            return self.bus.recv(timeout=timeout)
+        except (can.CanError, OSError, ValueError):
+            self.recv_errors += 1
+            self.decoder.rejected["malformed"] += 1
+            return _FAILED
 
     def _watch_inputs(self) -> None:
         """Two senders on an input ID or a flood (ecu.input_guard): a fault line when it begins,
@@ -487,19 +495,14 @@ class EcuService:
         the socket for the tick's drain) or a receive fails (counted; the rest of the wait is a
         sleep)."""
         if self.idle_rx:
-            recv, accept, decoder = self.bus.recv, self.decoder.accept, self.decoder
+            recv, accept = self._recv, self.decoder.accept
             budget, c0, n = DRAIN_BUDGET * self.tick_s - self._idle_cpu_s, cpu_clock(), 0
             while budget > 0:
                 left = until - clock()
                 if left <= 0:
                     break
-                try:
-                    msg = recv(timeout=left)
-                except (can.CanError, OSError, ValueError):
-                    self.recv_errors += 1
-                    decoder.rejected["malformed"] += 1
-                    break
-                if msg is None:
+                msg = recv(left)
+                if msg is None or msg is _FAILED:
                     break
                 accept(msg, clock())
                 n += 1

@@ -185,3 +185,66 @@ def test_prewarms_that_delay_their_ticks_are_stopped():
     s = service.summary()
     assert service.ticks == 50 and (s["prewarms"], s["prewarms_late"]) == (3, 3)
     assert s["prewarm_stopped_ms"] == pytest.approx(1.5) and service.prewarm_s == 0.0
+
+
+def test_a_failed_receive_between_ticks_is_counted_and_the_wait_goes_on_asleep():
+    """run()'s reception between ticks: a receive that raises (a udp_multicast datagram that is
+    not a CAN frame) is counted as malformed, the rest of the wait is a sleep (no busy loop on
+    a failing socket), and the frames behind it are taken by the tick's drain."""
+    import can
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import EcuService
+    from tools.rig.replay_bus import ReplayBus
+
+    class Junk(ReplayBus):
+        calls = 0
+
+        def recv(self, timeout=None):
+            Junk.calls += 1
+            if Junk.calls == 1:
+                raise can.CanOperationError("could not unpack received message")
+            return super().recv(timeout)
+
+    bus = Junk()
+    svc = EcuService(bus, EcuPipeline(), emit=lambda e: None)
+    svc.idle_rx = True
+    now, slept = [0.0], []
+
+    def sleep(s):
+        slept.append(s)
+        now[0] += s
+
+    bus.append(can.Message(timestamp=0.0, arbitration_id=0x7FF, data=bytes(8), is_extended_id=False))
+    svc._idle(0.015, lambda: now[0], sleep, lambda: 0.0)
+    assert Junk.calls == 1 and svc.recv_errors == 1 and svc.decoder.rejected["malformed"] == 1
+    assert slept == [pytest.approx(0.015)] and svc.idle_rx_frames == 0
+    svc.tick(now[0])                        # the frame behind it: the tick's drain
+    assert svc.decoder.rejected["unknown_id"] == 1
+
+
+def test_the_reception_between_ticks_stops_at_its_cpu_budget():
+    """A flood between ticks: the reception stops once it used DRAIN_BUDGET of the period's
+    CPU (checked every 16 frames), counts that, and sleeps the rest of the wait; the frames
+    still coming wait in the socket."""
+    import can
+    from ecu.pipeline import EcuPipeline
+    from ecu.service import DRAIN_BUDGET, EcuService
+
+    class Endless:
+        def recv(self, timeout=None):
+            return can.Message(timestamp=0.0, arbitration_id=0x7FF, data=bytes(8), is_extended_id=False)
+
+        def send(self, msg, timeout=None):
+            pass
+
+    svc = EcuService(Endless(), EcuPipeline(), emit=lambda e: None)
+    svc.idle_rx = True
+    cpu, slept = [0.0], []
+
+    def cpu_clock():
+        cpu[0] += 0.3 * DRAIN_BUDGET * svc.tick_s       # each reading: 30 % of the budget later
+        return cpu[0]
+
+    svc._idle(1.0, lambda: 0.0, slept.append, cpu_clock)
+    assert (svc.idle_rx_frames, svc.idle_rx_stopped) == (64, 1) and slept == [1.0]
+    assert svc.decoder.rejected["unknown_id"] == 64
