@@ -55,14 +55,20 @@ def options_fingerprint(options, _memo={}) -> str:  # noqa: B006 - the memo is t
     return hashlib.sha256(json.dumps(fields, sort_keys=True, default=list).encode()).hexdigest()
 
 
+def _connect(path):
+    """The cache at ``path`` (a file, or ":memory:"), its tables made where missing."""
+    db = sqlite3.connect(str(path), timeout=30.0)
+    db.executescript(_SCHEMA)
+    return db
+
+
 class ResultCache:
     """The SQLite cache (see the module docstring); ``None`` path: a cache in memory only."""
 
     def __init__(self, path):
         self.path = path
         try:
-            self.db = sqlite3.connect(":memory:" if path is None else str(path), timeout=30.0)
-            self.db.executescript(_SCHEMA)
+            self.db = _connect(":memory:" if path is None else path)
             self.by_path = {p: (s, m, i, h) for p, s, m, i, h in self.db.execute("SELECT * FROM files")}
         except sqlite3.Error as exc:
             raise UsageError(f"{path}: not a usable fleet cache ({exc}); remove it or give --cache") from None
@@ -107,12 +113,6 @@ class ResultCache:
     def close(self) -> None:
         self.commit()
         self.db.close()
-
-
-def _connect(path):
-    db = sqlite3.connect(str(path), timeout=30.0)
-    db.executescript(_SCHEMA)
-    return db
 
 
 def table_up_to_date(cache_path, out, digest: str) -> Path | None:
