@@ -53,6 +53,13 @@ SEND_OFFSET_S = 0.002
 DRAIN_BUDGET = 0.4          # live: at most this fraction of the tick period spent receiving
 SATURATE_16 = 0xFFFF
 _FAILED = object()          # EcuService._recv: the receive failed
+TIMINGS_KEPT = 100000       # run()'s per-tick timings: the first this many of each (summary()'s percentiles)
+
+
+def _keep(timings: list, value: float) -> None:
+    """One of run()'s timings noted, while fewer than TIMINGS_KEPT are."""
+    if len(timings) < TIMINGS_KEPT:
+        timings.append(value)
 
 
 class ClampingEncoder(ProtectedEncoder):
@@ -322,8 +329,8 @@ class EcuService:
             self.waited_s = self._wait(send_at)       # idle, not the tick's cost
         for msg in frames:
             self._send_frame(msg)
-        if send_at is not None and len(self.send_late_s) < 100000:
-            self.send_late_s.append(self._clock() - send_at)
+        if send_at is not None:
+            _keep(self.send_late_s, self._clock() - send_at)
         if self.collector is not None:
             self.collector.collect()
 
@@ -449,13 +456,11 @@ class EcuService:
         deadline = clock()
         while not self.stop_requested:
             start, cpu = clock(), cpu_clock()
-            if len(self.wake_late_s) < 100000:
-                self.wake_late_s.append(start - deadline)
+            _keep(self.wake_late_s, start - deadline)
             self.tick(start, send_at=deadline + self.send_offset_s)
             end, cpu = clock(), cpu_clock() - cpu
-            if len(self.tick_cost_s) < 100000:
-                self.tick_cost_s.append(end - start - self.waited_s)
-                self.tick_cpu_s.append(cpu)
+            _keep(self.tick_cost_s, end - start - self.waited_s)
+            _keep(self.tick_cpu_s, cpu)
             deadline += self.tick_s
             if end > deadline:
                 self.overruns += 1
@@ -467,16 +472,15 @@ class EcuService:
                 self.skipped_ticks += missed
             if self.max_starts is not None and self.reports >= self.max_starts:
                 break
-            if len(self.idle_rx_cpu_s) < 100000 and self.idle_rx:
-                self.idle_rx_cpu_s.append(self._idle_cpu_s)
+            if self.idle_rx:
+                _keep(self.idle_rx_cpu_s, self._idle_cpu_s)
             self._idle_cpu_s = 0.0
             if self.prewarm_s:
                 self._idle(deadline - self.prewarm_s, clock, sleep, cpu_clock)
                 if clock() < deadline - PREWARM_MIN_S:
                     c0 = cpu_clock()
                     self._prewarm()
-                    if len(self.prewarm_cpu_s) < 100000:
-                        self.prewarm_cpu_s.append(cpu_clock() - c0)
+                    _keep(self.prewarm_cpu_s, cpu_clock() - c0)
                     if clock() > deadline:          # it delayed the tick
                         self.prewarms_late += 1
                         if self.prewarms_late >= 3 and self.prewarms_late > 0.01 * self.prewarms:
